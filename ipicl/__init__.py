@@ -1,7 +1,12 @@
 """ipicl: particle position and size from interferometric particle images by an inverse problem."""
 
+from . import optics, presets
 from .box import Box
+from .optics import Layer, OpticalSystem
+from .render import render
+from .scene import Emitters, Particles, Tracers
 
 __version__ = "0.1.0"
 
-__all__ = ["Box", "__version__"]
+__all__ = ["Box", "Emitters", "Layer", "OpticalSystem", "Particles", "Tracers",
+           "optics", "presets", "render", "__version__"]

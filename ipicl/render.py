@@ -1,0 +1,393 @@
+"""Emitters to fields to images: the frame renderer (OpenCL, with a float64 numpy reference).
+
+The field of one point emitter of amplitude ``S`` at ``(x1, y1, z)`` on the sensor, through
+``M1(z)`` (particle to lens, lens included), the Gaussian-expanded aperture and ``M2`` (lens to
+sensor), is the Collins integral in closed form (paper eq. 17-22, numerics.md D.1)::
+
+    E(x2, y2) = -S exp(i phi) / (lambda^2 sqrt(B1x B1y B2x B2y))
+                * sum_l A_l sqrt(pi/ax_l) exp(-k^2 ux^2 / (4 ax_l)) sqrt(pi/ay_l) exp(-k^2 uy^2 / (4 ay_l))
+    ux = x1 / B1x + x2 / B2x,   ax_l = B_l / a^2 - (i k / 2) Btot_x / (B1x B2x)   (same for y)
+    phi = k n_medium z + k (A1x x1^2 / B1x + A1y y1^2 / B1y) / 2
+
+so each emitter is a rank-L sum of outer products of 1-D factors ``X_l(col) Y_l(row)``. The phase
+common to all emitters (``k`` times the on-axis optical path to the focal plane, ~1e6 rad) is
+dropped; the rest is reduced modulo 2 pi in float64 before anything is rounded. The quadratic
+phase ``k D2 r2^2 / (2 B2)`` is common to all emitters and cancels in every intensity mode; it is
+applied to ``mode="field"`` only.
+
+Values: the field is scaled by the pixel pitch, so ``"intensity"`` is the power falling on a
+pixel (point-sampled at its centre) in units of ``|S|^2``. ``oversample=s`` samples ``s x s``
+points per pixel and averages the intensity, i.e. integrates over a pixel of 100 % fill factor.
+Either way fringes above the sensor's Nyquist frequency alias as they would on a real sensor.
+
+Footprint: an emitter only touches the pixels inside the ellipse of radius
+``footprint * a |Btot| / B1`` (its geometric PI, plus a relative margin) plus ``margin``
+diffraction lengths ``lambda B2 / D_a``; the Gaussian expansion is below ~1e-2 of the plateau there.
+Both backends apply the same footprint.
+"""
+
+import numpy as np
+
+from . import _cl
+from .aperture import gaussian_expansion
+
+__all__ = ["render", "MODES", "footprints"]
+
+MODES = ("intensity", "modulus", "field", "incoherent_intensity", "incoherent_modulus")
+_MODE_CODE = {m: i for i, m in enumerate(MODES)}
+_TILE = 16
+# measured on a 2-core AVX-512 CPU with PoCL (bench/render.py): 16-wide float, 8-wide double,
+# four tiles per work-group to amortise PoCL's per-group scheduling
+_WG_TILES = 4
+
+
+def _check_args(mode, precision, oversample, footprint, margin, terms):
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if precision not in ("single", "double"):
+        raise ValueError(f"precision must be 'single' or 'double', got {precision!r}")
+    if int(oversample) != oversample or not 1 <= oversample <= 16:
+        raise ValueError(f"oversample must be an integer in [1, 16], got {oversample!r}")
+    if mode == "field" and oversample != 1:
+        raise ValueError("oversample must be 1 for mode='field' (a sensor integrates intensity, not field)")
+    if not 1.0 <= footprint <= 4.0:
+        raise ValueError(f"footprint must be in [1, 4] (relative PI radius), got {footprint!r}")
+    if not 0.0 <= margin <= 100.0:
+        raise ValueError(f"margin must be in [0, 100] diffraction lengths, got {margin!r}")
+    gaussian_expansion(terms)
+
+
+def _region(system, shape, window):
+    shape = system._frame_shape(shape)
+    if window is None:
+        return shape, (0, 0, shape[0], shape[1])
+    try:
+        r0, c0, nr, nc = (int(v) for v in window)
+    except (TypeError, ValueError):
+        raise ValueError(f"window must be (row0, col0, rows, cols) integers, got {window!r}") from None
+    if nr <= 0 or nc <= 0:
+        raise ValueError(f"window rows and cols must be > 0, got {window!r}")
+    return shape, (r0, c0, nr, nc)
+
+
+def footprints(system, emitters, shape=None, footprint=1.25, margin=8.0):
+    """Centre and radii of every emitter's footprint ellipse, in pixel coordinates of the frame.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    emitters : Emitters
+    shape : (int, int), optional
+        Frame shape (rows, cols); the sensor's by default.
+    footprint, margin : float
+        As in :func:`render`.
+
+    Returns
+    -------
+    col, row, radius_col, radius_row : ndarray of shape (E,), pixels
+    """
+    z = emitters.z
+    b1 = system.b1(z)
+    a = 0.5 * system.aperture_diameter
+    extra = margin * system.wavelength * system.sensor_distance / system.aperture_diameter + system.pixel_pitch
+    col, row = system.to_pixels(emitters.x, emitters.y, z, shape)
+    rc = (footprint * a * np.abs(system.b_tot(z, "x")) / b1 + extra) / system.pixel_pitch
+    rr = (footprint * a * np.abs(system.b_tot(z, "y")) / b1 + extra) / system.pixel_pitch
+    return col, row, rc, rr
+
+
+class _Geometry:
+    """Per-emitter closed-form quantities on the (oversampled) grid of one region, float64."""
+
+    def __init__(self, system, em, shape, region, oversample, terms, footprint, margin):
+        s = oversample
+        r0, c0, nr, nc = region
+        self.shape_fine = (nr * s, nc * s)
+        col, row, rc, rr = footprints(system, em, shape, footprint, margin)
+        # emitter centres and radii in fine-grid indices of the region
+        self.cc = (col - c0 + 0.5) * s - 0.5
+        self.rc = (row - r0 + 0.5) * s - 0.5
+        self.rad_c = rc * s
+        self.rad_r = rr * s
+        keep = ((self.cc + self.rad_c >= 0) & (self.cc - self.rad_c <= nc * s - 1)
+                & (self.rc + self.rad_r >= 0) & (self.rc - self.rad_r <= nr * s - 1))
+        self.index = np.nonzero(keep)[0]
+        for name in ("cc", "rc", "rad_c", "rad_r"):
+            setattr(self, name, getattr(self, name)[keep])
+
+        lam = system.wavelength
+        k = 2 * np.pi / lam
+        a2 = (0.5 * system.aperture_diameter) ** 2
+        A, B = gaussian_expansion(terms)
+        x1, y1, z = em.x[keep], em.y[keep], em.z[keep]
+        b2 = system.sensor_distance
+        b1 = system.b1(z)
+        m1x, m1y = system.m1(z, "x"), system.m1(z, "y")
+        btx, bty = system.b_tot(z, "x"), system.b_tot(z, "y")
+        phase = np.mod(k * system.n_medium * z
+                       + 0.5 * k * (m1x[..., 0, 0] * x1 ** 2 + m1y[..., 0, 0] * y1 ** 2) / b1,
+                       2 * np.pi)
+        pref = -em.amplitude[keep] * np.exp(1j * phase) * system.pixel_pitch / (lam ** 2 * b1 * b2)
+        ax = B[None, :] / a2 - 0.5j * k * (btx / (b1 * b2))[:, None]
+        ay = B[None, :] / a2 - 0.5j * k * (bty / (b1 * b2))[:, None]
+        # sensor coordinate of fine sample j: x2 = x2_0 + j * dx
+        sgn = system.sensor_sign()
+        cax, rax = system.axis_pixel(shape)
+        pitch = system.pixel_pitch
+        dx = sgn * pitch / s
+        x2_0 = sgn * pitch * (c0 - 0.5 + 0.5 / s - cax)
+        y2_0 = sgn * pitch * (r0 - 0.5 + 0.5 / s - rax)
+        self.x_c = (A[None, :] * pref[:, None]) * np.sqrt(np.pi / ax)
+        self.x_q = k ** 2 / (4 * ax)
+        self.x_u0 = x1 / b1 + x2_0 / b2
+        self.y_c = np.sqrt(np.pi / ay)
+        self.y_q = k ** 2 / (4 * ay)
+        self.y_u0 = y1 / b1 + y2_0 / b2
+        self.du = dx / b2
+        self.field_phase = (k * 0.5 / b2 * system.m2("x")[1, 1], x2_0, y2_0, dx)
+
+    def __len__(self):
+        return self.index.size
+
+
+def _table(c, q, u0, du, j0, n):
+    """c * exp(-q (u0 + du (j0 + j))^2) for j < n; c, q of shape (L,) -> (L, n) complex128."""
+    u = u0 + du * (j0 + np.arange(n))
+    return c[:, None] * np.exp(-q[:, None] * (u * u)[None, :])
+
+
+def _ellipse_mask(cols, rows, cc, rc, rad_c, rad_r):
+    dy = (rows[:, None] - rc) / rad_r
+    hw2 = rad_c * rad_c * (1.0 - dy * dy)
+    dc = cols[None, :] - cc
+    return dc * dc < hw2
+
+
+def _render_numpy(geo, mode):
+    nrf, ncf = geo.shape_fine
+    coherent = mode in ("intensity", "modulus", "field")
+    acc = np.zeros((nrf, ncf), np.complex128 if coherent else np.float64)
+    for e in range(len(geo)):
+        c_lo = max(0, int(np.ceil(geo.cc[e] - geo.rad_c[e])))
+        c_hi = min(ncf, int(np.floor(geo.cc[e] + geo.rad_c[e])) + 1)
+        r_lo = max(0, int(np.ceil(geo.rc[e] - geo.rad_r[e])))
+        r_hi = min(nrf, int(np.floor(geo.rc[e] + geo.rad_r[e])) + 1)
+        if c_hi <= c_lo or r_hi <= r_lo:
+            continue
+        X = _table(geo.x_c[e], geo.x_q[e], geo.x_u0[e], geo.du, c_lo, c_hi - c_lo)
+        Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
+        f = Y.T @ X
+        mask = _ellipse_mask(np.arange(c_lo, c_hi, dtype=np.float64), np.arange(r_lo, r_hi, dtype=np.float64),
+                             geo.cc[e], geo.rc[e], geo.rad_c[e], geo.rad_r[e])
+        f = np.where(mask, f, 0)
+        view = acc[r_lo:r_hi, c_lo:c_hi]
+        if coherent:
+            view += f
+        elif mode == "incoherent_intensity":
+            view += f.real ** 2 + f.imag ** 2
+        else:
+            view += np.abs(f)
+    if mode == "intensity":
+        return acc.real ** 2 + acc.imag ** 2
+    if mode == "modulus":
+        return np.abs(acc)
+    return acc
+
+
+def _csr_tiles(col0, row0, ncols, nrows, geo, n_tiles_x):
+    """Tiles each emitter's window covers and its footprint touches, as CSR lists per tile."""
+    tx0, ty0 = col0 // _TILE, row0 // _TILE
+    ntx, nty = ncols // _TILE, nrows // _TILE
+    counts = ntx * nty
+    e_of = np.repeat(np.arange(counts.size), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    tx = tx0[e_of] + local % ntx[e_of]
+    ty = ty0[e_of] + local // ntx[e_of]
+    # nearest point of the tile to the ellipse centre decides whether the footprint reaches it
+    near_c = np.clip(geo.cc[e_of], tx * _TILE, tx * _TILE + _TILE - 1)
+    near_r = np.clip(geo.rc[e_of], ty * _TILE, ty * _TILE + _TILE - 1)
+    dist = ((near_c - geo.cc[e_of]) / geo.rad_c[e_of]) ** 2 + ((near_r - geo.rc[e_of]) / geo.rad_r[e_of]) ** 2
+    hit = dist < 1.0
+    tiles = (ty * n_tiles_x + tx)[hit]
+    emit = e_of[hit]
+    order = np.argsort(tiles, kind="stable")
+    return tiles[order], emit[order].astype(np.int32)
+
+
+def _render_opencl(geo, mode, precision, queue, terms, fast_math):
+    import pyopencl as cl
+
+    nrf, ncf = geo.shape_fine
+    n_tiles_x = -(-ncf // (_TILE * _WG_TILES)) * _WG_TILES
+    n_tiles_y = -(-nrf // _TILE)
+    pad_c, pad_r = n_tiles_x * _TILE, n_tiles_y * _TILE
+    real = np.float32 if precision == "single" else np.float64
+    real_name = "float" if precision == "single" else "double"
+    is_cpu = bool(queue.device.type & cl.device_type.CPU)
+    vw = (16 if precision == "single" else 8) if is_cpu else 1
+    out_dtype = np.dtype(real) if mode != "field" else np.dtype((real, 2))
+    ctx = queue.context
+    mf = cl.mem_flags
+    out = np.zeros((pad_r, pad_c), out_dtype)
+    if len(geo) == 0:
+        return _finish(out[:nrf, :ncf], mode)
+
+    lo_c = np.clip(np.floor(geo.cc - geo.rad_c), 0, pad_c - 1).astype(np.int64) // _TILE * _TILE
+    hi_c = (np.clip(np.floor(geo.cc + geo.rad_c), 0, pad_c - 1).astype(np.int64) // _TILE + 1) * _TILE
+    lo_r = np.clip(np.floor(geo.rc - geo.rad_r), 0, pad_r - 1).astype(np.int64) // _TILE * _TILE
+    hi_r = (np.clip(np.floor(geo.rc + geo.rad_r), 0, pad_r - 1).astype(np.int64) // _TILE + 1) * _TILE
+    ncols, nrows = hi_c - lo_c, hi_r - lo_r
+    tiles, tile_list = _csr_tiles(lo_c, lo_r, ncols, nrows, geo, n_tiles_x)
+    tile_start = np.zeros(n_tiles_x * n_tiles_y + 1, np.int32)
+    np.cumsum(np.bincount(tiles, minlength=n_tiles_x * n_tiles_y), out=tile_start[1:])
+
+    L = geo.x_c.shape[1]
+    xlen = np.repeat(ncols, L)
+    ylen = np.repeat(nrows, L)
+    xoff = np.concatenate(([0], np.cumsum(xlen)[:-1]))
+    yoff = np.concatenate(([0], np.cumsum(ylen)[:-1]))
+    xr, xi = _tables(queue, real, real_name, geo.x_c, geo.x_q, geo.x_u0, geo.du, lo_c, xlen, xoff)
+    yr, yi = _tables(queue, real, real_name, geo.y_c, geo.y_q, geo.y_u0, geo.du, lo_r, ylen, yoff)
+
+    em_win = np.stack([lo_c, lo_r, ncols, nrows], axis=1).astype(np.int32)
+    em_off = np.stack([xoff[::L], yoff[::L]], axis=1).astype(np.int32)
+    em_mask = np.stack([geo.cc, geo.rc, geo.rad_c, geo.rad_r], axis=1).astype(real)
+    defines = dict(REAL=real_name, NTERMS=terms, VW=vw, TILE_ROWS=_TILE, TILE_COLS=_TILE, MODE=_MODE_CODE[mode])
+    accumulate = _cl.kernel(queue, "render", "accumulate", defines, fast_math)
+
+    def buf(a):
+        return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
+
+    tl = tile_list if tile_list.size else np.zeros(1, np.int32)
+    out_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
+    accumulate(queue, (pad_c // vw, pad_r), (_TILE // vw * _WG_TILES, _TILE),
+                   np.int32(n_tiles_x), buf(tile_start), buf(tl), buf(em_win), buf(em_off),
+                   buf(em_mask), xr, xi, yr, yi, out_buf, np.int32(pad_c))
+    cl.enqueue_copy(queue, out, out_buf)
+    return _finish(out[:nrf, :ncf], mode)
+
+
+def _tables(queue, real, real_name, c, q, u0, du, j0, length, offset):
+    """All (emitter, term) rows of one table family, as device buffers (real, imaginary)."""
+    import pyopencl as cl
+
+    ctx = queue.context
+    mf = cl.mem_flags
+    E, L = c.shape
+    total = int(length.sum())
+    params = np.zeros((E * L, 8))
+    params[:, 0] = c.real.ravel()
+    params[:, 1] = c.imag.ravel()
+    params[:, 2] = q.real.ravel()
+    params[:, 3] = q.imag.ravel()
+    params[:, 4] = np.repeat(u0 + du * j0, L)
+    params[:, 5] = du
+    if _cl.has_fp64(queue.device):
+        tables = _cl.kernel(queue, "tables", "tables", dict(REAL=real_name))
+        tr = cl.Buffer(ctx, mf.READ_WRITE, max(total, 1) * np.dtype(real).itemsize)
+        ti = cl.Buffer(ctx, mf.READ_WRITE, max(total, 1) * np.dtype(real).itemsize)
+        maxlen = int(length.max())
+        tables(queue, (maxlen, E * L), None,
+                   cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params),
+                   cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=offset.astype(np.int32)),
+                   cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=length.astype(np.int32)),
+                   tr, ti)
+        return tr, ti
+    # no fp64 on the device: the same float64 formula on the host, rounded once
+    vals = np.empty(total, np.complex128)
+    for r in range(E * L):
+        e, l = divmod(r, L)
+        vals[offset[r]:offset[r] + length[r]] = _table(
+            c[e, l:l + 1], q[e, l:l + 1], u0[e], du, j0[e], int(length[r]))[0]
+    tr = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=vals.real.astype(real))
+    ti = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=vals.imag.astype(real))
+    return tr, ti
+
+
+def _finish(out, mode):
+    if mode == "field":
+        return out[..., 0] + 1j * out[..., 1]
+    return np.ascontiguousarray(out)
+
+
+def _apply_field_phase(field, geo):
+    ck, x2_0, y2_0, dx = geo.field_phase
+    nr, nc = field.shape
+    x2 = x2_0 + dx * np.arange(nc)
+    y2 = y2_0 + dx * np.arange(nr)
+    return field * np.exp(1j * np.mod(ck * (y2[:, None] ** 2 + x2[None, :] ** 2), 2 * np.pi))
+
+
+def render(system, scene, shape=None, *, mode="intensity", precision="single", queue=None,
+           window=None, oversample=1, terms=10, footprint=1.25, margin=8.0, backend=None,
+           fast_math=False):
+    """Render a camera frame (or a window of it) of tracers, particles or raw emitters.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+        The optical set-up.
+    scene : Tracers, Particles or Emitters
+        What is in front of the camera (SI units).
+    shape : (int, int), optional
+        Frame shape (rows, cols), centred on the optical axis; the sensor's by default.
+    mode : str
+        ``"intensity"`` (default) ``|sum of fields|^2``, what a sensor records;
+        ``"modulus"`` ``|sum of fields|`` (the paper's eq. 24); ``"field"`` the complex sum;
+        ``"incoherent_intensity"`` ``sum |field|^2``; ``"incoherent_modulus"`` ``sum |field|``
+        (paper eq. 27 and 31: glare-point images added after taking the modulus, no fringes).
+    precision : {"single", "double"}
+        Accumulation precision on OpenCL (the 1-D factors are always evaluated in float64).
+        The numpy reference path is float64 whatever this says.
+    queue : pyopencl.CommandQueue, optional
+        Device to run on; see :func:`ipicl._cl.get_queue` for the default.
+    window : (row0, col0, rows, cols), optional
+        Render only this region of the frame (pixels).
+    oversample : int
+        ``s x s`` samples per pixel, intensity averaged over the pixel (1: point sampling).
+    terms : {10, 15}
+        Gaussian terms of the aperture expansion.
+    footprint : float
+        Footprint radius relative to the geometric PI radius, in [1, 4].
+    margin : float
+        Extra footprint radius in diffraction lengths ``lambda B2 / D_a``.
+    backend : {None, "opencl", "numpy"}
+        ``None``: OpenCL unless ``IPICL_OPENCL=0``.
+    fast_math : bool
+        Build the OpenCL kernels with ``-cl-fast-relaxed-math``.
+
+    Returns
+    -------
+    ndarray of shape (rows, cols)
+        float32 (single) or float64 (double, numpy); complex for ``mode="field"``.
+
+    Examples
+    --------
+    >>> import ipicl
+    >>> from ipicl import presets
+    >>> s = presets.bubble_tank()
+    >>> img = ipicl.render(s, ipicl.Tracers(0.0, 0.0, 4e-3), shape=(128, 128))
+    >>> img.shape
+    (128, 128)
+    """
+    _check_args(mode, precision, oversample, footprint, margin, terms)
+    if backend not in (None, "opencl", "numpy"):
+        raise ValueError(f"backend must be None, 'opencl' or 'numpy', got {backend!r}")
+    if not hasattr(scene, "emitters"):
+        raise ValueError(f"scene must be Tracers, Particles or Emitters, got {type(scene).__name__}")
+    shape, region = _region(system, shape, window)
+    em = scene.emitters(system)
+    geo = _Geometry(system, em, shape, region, int(oversample), terms, footprint, margin)
+    use_cl = backend == "opencl" or (backend is None and _cl.opencl_enabled())
+    if use_cl:
+        q = _cl.get_queue(queue)
+        img = _render_opencl(geo, mode, precision, q, terms, fast_math)
+    else:
+        img = _render_numpy(geo, mode)
+    if mode == "field":
+        return _apply_field_phase(img, geo)
+    s = int(oversample)
+    if s > 1:
+        nr, nc = region[2], region[3]
+        img = img.reshape(nr, s, nc, s).mean(axis=(1, 3))
+    return img

@@ -1,0 +1,192 @@
+"""What is in front of the camera: tracers (single emitters) and particles (glare-point emitters).
+
+Both turn into :class:`Emitters`, the renderer's input: point sources in the particle's medium
+with a position (m), a complex amplitude and a group (the particle they belong to).
+
+Particles: each bubble or droplet contributes its glare points (:mod:`ipicl.scattering`) at
+``x_p + w d / 2`` along the scattering-plane direction (x), in the plane through the particle
+centre, with the glare-point amplitude times the phase of the illuminating plane wave at the
+particle. The laser travels in the x-z plane at ``theta_0`` to the line of sight, i.e. along
+``(sin theta_0, 0, -cos theta_0)`` (z points away from the camera); its phase
+``k n (x sin theta_0 - z cos theta_0)`` (~1e5 rad) is reduced modulo 2 pi in float64 here.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Tracers", "Particles", "Emitters"]
+
+
+def _column(name, value, n=None, dtype=np.float64):
+    arr = np.atleast_1d(np.asarray(value))
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
+    if arr.dtype.kind not in "biufc":
+        raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+    if np.dtype(dtype).kind != "c" and arr.dtype.kind == "c":
+        raise ValueError(f"{name} must be real, got complex values")
+    arr = arr.astype(dtype)
+    if n is not None and arr.size not in (1, n):
+        raise ValueError(f"{name} has {arr.size} values, expected 1 or {n}")
+    if n is not None and arr.size == 1:
+        arr = np.repeat(arr, n)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite (no NaN or inf)")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Emitters:
+    """Point emitters, the renderer's input.
+
+    Parameters
+    ----------
+    x, y, z : ndarray of shape (E,)
+        Position (m): transverse, and distance from the focal plane (positive away from the camera).
+    amplitude : ndarray of shape (E,), complex
+        Complex source amplitude (dimensionless: a glare point's scattering amplitude S).
+    group : ndarray of shape (E,), int
+        Index of the particle (or tracer) each emitter belongs to.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    amplitude: np.ndarray
+    group: np.ndarray
+
+    def __post_init__(self):
+        x = _column("x", self.x)
+        n = x.size
+        object.__setattr__(self, "x", x)
+        object.__setattr__(self, "y", _column("y", self.y, n))
+        object.__setattr__(self, "z", _column("z", self.z, n))
+        object.__setattr__(self, "amplitude", _column("amplitude", self.amplitude, n, np.complex128))
+        object.__setattr__(self, "group", _column("group", self.group, n, np.int64))
+
+    def __len__(self):
+        return self.x.size
+
+    def emitters(self, system):
+        """Identity: already emitters."""
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class Tracers:
+    """Single point emitters (DPTV tracer particles).
+
+    Parameters
+    ----------
+    x, y : float or ndarray of shape (N,)
+        Transverse position (m).
+    z : float or ndarray of shape (N,)
+        Distance from the focal plane (m), positive away from the camera.
+    amplitude : complex or ndarray of shape (N,)
+        Complex source amplitude (default 1).
+
+    Examples
+    --------
+    >>> import ipicl
+    >>> t = ipicl.Tracers([0.0, 1e-3], [0.0, 0.0], [2e-3, 4e-3])
+    >>> len(t)
+    2
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    amplitude: object = 1.0
+
+    def __post_init__(self):
+        x = _column("x", self.x)
+        n = x.size
+        object.__setattr__(self, "x", x)
+        object.__setattr__(self, "y", _column("y", self.y, n))
+        object.__setattr__(self, "z", _column("z", self.z, n))
+        object.__setattr__(self, "amplitude", _column("amplitude", self.amplitude, n, np.complex128))
+
+    def __len__(self):
+        return self.x.size
+
+    def __getitem__(self, index):
+        index = np.atleast_1d(np.arange(len(self))[index])
+        return Tracers(self.x[index], self.y[index], self.z[index], self.amplitude[index])
+
+    def emitters(self, system):
+        """One emitter per tracer, group = tracer index."""
+        return Emitters(self.x, self.y, self.z, self.amplitude, np.arange(len(self)))
+
+
+@dataclass(frozen=True, eq=False)
+class Particles:
+    """Spherical bubbles or droplets.
+
+    Parameters
+    ----------
+    x, y : float or ndarray of shape (N,)
+        Centre, transverse (m); the scattering plane is x-z.
+    z : float or ndarray of shape (N,)
+        Centre, distance from the focal plane (m), positive away from the camera.
+    d : float or ndarray of shape (N,)
+        Diameter (m), > 0.
+
+    Examples
+    --------
+    >>> import ipicl
+    >>> p = ipicl.Particles(0.0, 0.0, 4e-3, 100e-6)
+    >>> float(p.d[0])
+    0.0001
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    d: np.ndarray
+
+    def __post_init__(self):
+        n = max(np.size(v) for v in (self.x, self.y, self.z, self.d))
+        for name in ("x", "y", "z", "d"):
+            object.__setattr__(self, name, _column(name, getattr(self, name), n))
+        if np.any(self.d <= 0):
+            raise ValueError("d must be > 0 (particle diameter in metres)")
+
+    def __len__(self):
+        return self.x.size
+
+    def __getitem__(self, index):
+        index = np.atleast_1d(np.arange(len(self))[index])
+        return Particles(self.x[index], self.y[index], self.z[index], self.d[index])
+
+    def emitters(self, system, orders=(0, 1, 2), threshold=1e-3):
+        """Glare points of every particle as emitters (group = particle index).
+
+        Parameters
+        ----------
+        system : OpticalSystem
+        orders : tuple of int
+            Scattering orders p that form glare points.
+        threshold : float
+            Glare points weaker than this fraction of the particle's strongest are skipped.
+
+        Returns
+        -------
+        Emitters
+        """
+        from .scattering import emitter_table
+
+        theta = system.scattering_angle_at(self.x, self.z)
+        w, amp, valid = emitter_table(system, self.d, theta, orders=orders, threshold=threshold)
+        k_n = 2 * np.pi / system.wavelength * system.n_medium
+        th0 = system.scattering_angle
+        phase = np.mod(k_n * (self.x * np.sin(th0) - self.z * np.cos(th0)), 2 * np.pi)
+        amp = amp * np.exp(1j * phase)[:, None]
+        rows, cols = np.nonzero(valid)
+        return Emitters(
+            x=self.x[rows] + w[rows, cols] * self.d[rows] / 2,
+            y=self.y[rows],
+            z=self.z[rows],
+            amplitude=amp[rows, cols],
+            group=rows,
+        )

@@ -1,0 +1,48 @@
+"""Shared fixtures: tests run once per available OpenCL device (``IPICL_TEST_DEVICES`` narrows it)."""
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from ipicl import _cl  # noqa: E402
+
+
+def _device_params():
+    if not _cl.opencl_enabled():
+        return [pytest.param(None, marks=pytest.mark.skip(reason="OpenCL turned off (IPICL_OPENCL=0)"))]
+    found = _cl.devices()
+    if not found:
+        return [pytest.param(None, marks=pytest.mark.skip(reason="no OpenCL device found"))]
+    wanted = os.environ.get("IPICL_TEST_DEVICES")
+    indices = [int(v) for v in wanted.split(",")] if wanted else range(len(found))
+    return [pytest.param(i, id=f"dev{i}-{found[i].name.strip()[:24]}") for i in indices]
+
+
+@pytest.fixture(params=_device_params(), scope="session")
+def queue(request):
+    """A command queue on each OpenCL device in turn."""
+    import pyopencl as cl
+
+    dev = _cl.devices()[request.param]
+    return cl.CommandQueue(cl.Context([dev]))
+
+
+@pytest.fixture(params=["single", "double"])
+def precision(request, queue):
+    """Both precisions; double skips where the device lacks cl_khr_fp64."""
+    if request.param == "double" and not _cl.has_fp64(queue.device):
+        pytest.skip(f"{queue.device.name} lacks cl_khr_fp64")
+    return request.param
+
+
+@pytest.fixture(scope="session")
+def shared_dir():
+    """The project's shared/ folder beside the checkout (skips when absent)."""
+    path = Path(__file__).resolve().parents[2] / "shared"
+    if not path.is_dir():
+        pytest.skip(f"shared data folder not found at {path}")
+    return path
