@@ -16,6 +16,7 @@ their p = 0 term and no p >= 1 part; ``reflection="raw"`` keeps the textbook Deb
 """
 
 import numpy as np
+from scipy.special import erfc
 
 from . import _validate
 from .mie import amplitude_sums, log_derivative_xi, mie_coefficients, wiscombe_terms
@@ -122,9 +123,15 @@ def debye_coefficients(m, x, p_max, reflection="physical", n_terms=None):
 
 
 def _remove_diffraction(a0, b0, x):
-    """Reflection-only p = 0 coefficients: drop the 1/2 of the partial waves that hit the sphere."""
+    """Reflection-only p = 0 coefficients: drop the 1/2 of the partial waves that hit the sphere.
+
+    The cut at impact parameter n + 1/2 = x is tapered over the width x^(1/3) of the edge
+    region; a sharp cut makes the result jump by a whole partial wave whenever x crosses
+    n + 1/2 (a sawtooth in x of ~10 % at x ~ 100 for the p = 0 glare point).
+    """
     n = np.arange(1, a0.shape[-1] + 1)
-    hit = (n + 0.5) <= x
+    width = max(1.0, 0.5 * x ** (1.0 / 3.0))
+    hit = 0.5 * erfc((n + 0.5 - x) / width)
     return a0 - 0.5 * hit, b0 - 0.5 * hit
 
 
@@ -145,8 +152,9 @@ def debye_S1S2(m, x, theta, p, reflection="physical", diffraction=True):
     reflection : {"physical", "raw"}
         Treatment of the evanescent partial waves of bubbles, see :func:`debye_coefficients`.
     diffraction : bool
-        If False, remove the diffraction (1/2 for every partial wave with n + 1/2 <= x) from
-        p = 0, leaving the reflected wave (the p = 0 glare point).
+        If False, remove the diffraction (1/2 for every partial wave with n + 1/2 <= x, tapered
+        over the edge region of width ~x^(1/3)) from p = 0, leaving the reflected wave (the
+        p = 0 glare point).
 
     Returns
     -------
