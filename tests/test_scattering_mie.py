@@ -31,7 +31,6 @@ def test_mie_matches_miepython(m, x):
     _compare_with_miepython(m, x)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("m", [0.75, 1 / 1.333, 1.333, 1.5])
 def test_mie_matches_miepython_x10000(m):
     _compare_with_miepython(m, 10000.0)

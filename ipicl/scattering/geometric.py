@@ -191,8 +191,8 @@ def ray_families(m, orders=(0, 1, 2)):
     Examples
     --------
     >>> from ipicl.scattering.geometric import ray_families
-    >>> [(f.p, f.k, f.q) for f in ray_families(1 / 1.333, (0, 1, 2))]
-    [(0, 0, 1), (1, 0, 1), (2, 0, 1), (2, 0, -1)]
+    >>> [(f.p, f.k, f.q) for f in ray_families(1 / 1.333, (0, 1, 2))]   # (2, -1, 1): only at 180 deg
+    [(0, 0, 1), (1, 0, 1), (2, -1, 1), (2, 0, 1), (2, 0, -1)]
     """
     return _families(_validate.relative_index(m), _validate.orders(orders))
 
@@ -236,7 +236,7 @@ def trace_rays(m, theta, orders=(0, 1, 2)):
     >>> import numpy as np
     >>> from ipicl.scattering.geometric import trace_rays
     >>> rays = trace_rays(1.333, np.radians(60.0), (0, 1))
-    >>> np.round(rays.w[:, 0], 4).tolist()     # numerics.md C.2: +0.8660, -0.9742
+    >>> np.round(rays.w[rays.exists[:, 0], 0], 4).tolist()     # numerics.md C.2: +0.8660, -0.9742
     [0.866, -0.9742]
     """
     m = _validate.relative_index(m)
@@ -301,8 +301,8 @@ def fresnel_coefficients(m, tau):
     >>> import numpy as np
     >>> from ipicl.scattering.geometric import fresnel_coefficients
     >>> rp, rl = fresnel_coefficients(1.5, np.pi / 2)      # normal incidence
-    >>> round(rp.real, 6), round(rl.real, 6)
-    (-0.2, 0.2)
+    >>> print(round(float(rp.real), 6), round(float(rl.real), 6))
+    -0.2 0.2
     """
     m = _validate.relative_index(m)
     tau = np.asarray(tau, dtype=np.float64)
@@ -342,8 +342,8 @@ def go_amplitudes(m, x, rays, polarisation="perpendicular"):
     >>> from ipicl.scattering.geometric import trace_rays, go_amplitudes
     >>> rays = trace_rays(1.333, np.radians(30.0), (1,))
     >>> s = go_amplitudes(1.333, 1000.0, rays)
-    >>> round(float(abs(s[0, 0])), 1)
-    1026.6
+    >>> round(float(abs(s[rays.exists]).max()), 1)
+    1018.6
     """
     m = _validate.relative_index(m)
     pol = _validate.polarisation(polarisation)
