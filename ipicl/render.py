@@ -39,6 +39,7 @@ _TILE = 16
 # measured on a 2-core AVX-512 CPU with PoCL (bench/render.py): 16-wide float, 8-wide double,
 # four tiles per work-group to amortise PoCL's per-group scheduling
 _WG_TILES = 4
+_RB_CPU = 4
 
 
 def _check_args(mode, precision, oversample, footprint, margin, terms):
@@ -252,7 +253,9 @@ def _render_opencl(geo, mode, precision, queue, terms, fast_math):
     em_win = np.stack([lo_c, lo_r, ncols, nrows], axis=1).astype(np.int32)
     em_off = np.stack([xoff[::L], yoff[::L]], axis=1).astype(np.int32)
     em_mask = np.stack([geo.cc, geo.rc, geo.rad_c, geo.rad_r], axis=1).astype(real)
-    defines = dict(REAL=real_name, NTERMS=terms, VW=vw, TILE_ROWS=_TILE, TILE_COLS=_TILE, MODE=_MODE_CODE[mode])
+    rb = _RB_CPU if is_cpu else 1
+    defines = dict(REAL=real_name, NTERMS=terms, VW=vw, RB=rb, TILE_ROWS=_TILE, TILE_COLS=_TILE,
+                   MODE=_MODE_CODE[mode])
     accumulate = _cl.kernel(queue, "render", "accumulate", defines, fast_math)
 
     def buf(a):
@@ -260,7 +263,7 @@ def _render_opencl(geo, mode, precision, queue, terms, fast_math):
 
     tl = tile_list if tile_list.size else np.zeros(1, np.int32)
     out_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    accumulate(queue, (pad_c // vw, pad_r), (_TILE // vw * _WG_TILES, _TILE),
+    accumulate(queue, (pad_c // vw, pad_r // rb), (_TILE // vw * _WG_TILES, _TILE // rb),
                    np.int32(n_tiles_x), buf(tile_start), buf(tl), buf(em_win), buf(em_off),
                    buf(em_mask), xr, xi, yr, yi, out_buf, np.int32(pad_c))
     cl.enqueue_copy(queue, out, out_buf)
@@ -286,12 +289,19 @@ def _tables(queue, real, real_name, c, q, u0, du, j0, length, offset):
         tables = _cl.kernel(queue, "tables", "tables", dict(REAL=real_name))
         tr = cl.Buffer(ctx, mf.READ_WRITE, max(total, 1) * np.dtype(real).itemsize)
         ti = cl.Buffer(ctx, mf.READ_WRITE, max(total, 1) * np.dtype(real).itemsize)
-        maxlen = int(length.max())
-        tables(queue, (maxlen, E * L), None,
-                   cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params),
-                   cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=offset.astype(np.int32)),
-                   cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=length.astype(np.int32)),
-                   tr, ti)
+        chunks = length // 16
+        chunk_row = np.repeat(np.arange(E * L, dtype=np.int32), chunks)
+        chunk_pos = ((np.arange(chunks.sum()) - np.repeat(np.cumsum(chunks) - chunks, chunks)) * 16).astype(np.int32)
+        # pad to whole work-groups with copies of chunk 0: they rewrite the same values
+        pad = -chunk_row.size % 16
+        chunk_row = np.concatenate([chunk_row, np.zeros(pad, np.int32)])
+        chunk_pos = np.concatenate([chunk_pos, np.zeros(pad, np.int32)])
+        tables(queue, (chunk_row.size,), (16,),
+               cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params),
+               cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=chunk_row),
+               cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=chunk_pos),
+               cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=offset.astype(np.int32)),
+               tr, ti)
         return tr, ti
     # no fp64 on the device: the same float64 formula on the host, rounded once
     vals = np.empty(total, np.complex128)

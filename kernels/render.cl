@@ -13,12 +13,14 @@
  *   REAL       float | double   precision of the accumulation (double needs cl_khr_fp64)
  *   NTERMS     number of Gaussian terms L (10 or 15)
  *   VW         columns per work-item: 1, 2, 4, 8 or 16 (explicit SIMD on CPUs, 1 on GPUs)
+ *   RB         rows per work-item (register blocking; divides TILE_ROWS)
  *   TILE_ROWS  tile height in pixels
  *   TILE_COLS  tile width in pixels (a multiple of VW)
  *   MODE       0 intensity |sum f|^2, 1 modulus |sum f|, 2 field sum f (REAL2 out),
  *              3 incoherent intensity sum |f|^2, 4 incoherent modulus sum |f|
  *
- * Kernel accumulate, NDRange (padded_cols / VW, padded_rows), work-group (TILE_COLS / VW, TILE_ROWS):
+ * Kernel accumulate, NDRange (padded_cols / VW, padded_rows / RB),
+ * work-group (k * TILE_COLS / VW, TILE_ROWS / RB) for k whole tiles per row:
  *   n_tiles_x   int          tiles per row of tiles
  *   tile_start  int[T + 1]   CSR offsets into tile_list
  *   tile_list   int[]        emitter indices, per tile
@@ -45,7 +47,8 @@ typedef REAL realv;
 #define LANE_OFFSETS ((REAL)0)
 #else
 typedef CAT(REAL, VW) realv;
-#define VLOAD(p) CAT(vload, VW)(0, p)
+/* X tables are laid out on tile-aligned windows, so every vector load is aligned */
+#define VLOAD(p) (*(__global const realv *)(p))
 #define VSTORE(v, p) CAT(vstore, VW)(v, 0, p)
 #if VW == 2
 #define LANE_OFFSETS ((realv)(0, 1))
@@ -75,12 +78,15 @@ __kernel void accumulate(const int n_tiles_x,
                          const int out_cols)
 {
     const int col = get_global_id(0) * VW;
-    const int row = get_global_id(1);
-    const int tile = (row / TILE_ROWS) * n_tiles_x + col / TILE_COLS;
+    const int row0 = get_global_id(1) * RB;
+    const int tile = (row0 / TILE_ROWS) * n_tiles_x + col / TILE_COLS;
     const realv colv = (realv)((REAL)col) + LANE_OFFSETS;
 
-    realv acc_r = (realv)(0);
-    realv acc_i = (realv)(0);
+    realv acc_r[RB], acc_i[RB];
+    for (int k = 0; k < RB; ++k) {
+        acc_r[k] = (realv)(0);
+        acc_i[k] = (realv)(0);
+    }
 
     const int first = tile_start[tile];
     const int last = tile_start[tile + 1];
@@ -90,52 +96,68 @@ __kernel void accumulate(const int n_tiles_x,
         const int2 off = em_off[e];
         const real4 ell = em_mask[e];
 
-        /* half-width of the footprint ellipse on this row; rows outside give a negative value */
-        const REAL dy = ((REAL)row - ell.y) / ell.w;
-        const REAL hw2 = ell.z * ell.z * ((REAL)1 - dy * dy);
-        if (hw2 < (REAL)0)
+        /* footprint ellipse: squared half-width on each row (negative outside) */
+        REAL hw2[RB];
+        REAL any = (REAL)(-1);
+        for (int k = 0; k < RB; ++k) {
+            const REAL dy = ((REAL)(row0 + k) - ell.y) / ell.w;
+            hw2[k] = ell.z * ell.z * ((REAL)1 - dy * dy);
+            any = fmax(any, hw2[k]);
+        }
+        if (any < (REAL)0)
             continue;
         const realv dc = colv - (realv)(ell.x);
-        const realv keep = select((realv)(0), (realv)(1), isless(dc * dc, (realv)(hw2)));
+        const realv dc2 = dc * dc;
 
+        /* RB rows share each load of the column factors: register blocking as in a GEMM */
         const int jx = col - win.x;
-        const int jy = row - win.y;
-        realv fr = (realv)(0);
-        realv fi = (realv)(0);
+        const int jy = row0 - win.y;
+        realv fr[RB], fi[RB];
+        for (int k = 0; k < RB; ++k) {
+            fr[k] = (realv)(0);
+            fi[k] = (realv)(0);
+        }
         #pragma unroll
         for (int l = 0; l < NTERMS; ++l) {
             const realv ar = VLOAD(xr + off.x + l * win.z + jx);
             const realv ai = VLOAD(xi + off.x + l * win.z + jx);
-            const REAL br = yr[off.y + l * win.w + jy];
-            const REAL bi = yi[off.y + l * win.w + jy];
-            fr += ar * br - ai * bi;
-            fi += ar * bi + ai * br;
+            for (int k = 0; k < RB; ++k) {
+                const REAL br = yr[off.y + l * win.w + jy + k];
+                const REAL bi = yi[off.y + l * win.w + jy + k];
+                fr[k] += ar * br - ai * bi;
+                fi[k] += ar * bi + ai * br;
+            }
         }
+        for (int k = 0; k < RB; ++k) {
+            const realv keep = select((realv)(0), (realv)(1), isless(dc2, (realv)(hw2[k])));
 #if MODE == 3
-        acc_r += keep * (fr * fr + fi * fi);
+            acc_r[k] += keep * (fr[k] * fr[k] + fi[k] * fi[k]);
 #elif MODE == 4
-        acc_r += keep * sqrt(fr * fr + fi * fi);
+            acc_r[k] += keep * sqrt(fr[k] * fr[k] + fi[k] * fi[k]);
 #else
-        acc_r += keep * fr;
-        acc_i += keep * fi;
+            acc_r[k] += keep * fr[k];
+            acc_i[k] += keep * fi[k];
 #endif
+        }
     }
 
-    const int base = row * out_cols + col;
+    for (int k = 0; k < RB; ++k) {
+        const int base = (row0 + k) * out_cols + col;
 #if MODE == 0
-    VSTORE(acc_r * acc_r + acc_i * acc_i, out + base);
+        VSTORE(acc_r[k] * acc_r[k] + acc_i[k] * acc_i[k], out + base);
 #elif MODE == 1
-    VSTORE(sqrt(acc_r * acc_r + acc_i * acc_i), out + base);
+        VSTORE(sqrt(acc_r[k] * acc_r[k] + acc_i[k] * acc_i[k]), out + base);
 #elif MODE == 2
-    /* interleaved complex output */
-    REAL tr[VW], ti[VW];
-    VSTORE(acc_r, tr);
-    VSTORE(acc_i, ti);
-    for (int k = 0; k < VW; ++k) {
-        out[2 * (base + k)] = tr[k];
-        out[2 * (base + k) + 1] = ti[k];
-    }
+        /* interleaved complex output */
+        REAL tr[VW], ti[VW];
+        VSTORE(acc_r[k], tr);
+        VSTORE(acc_i[k], ti);
+        for (int j = 0; j < VW; ++j) {
+            out[2 * (base + j)] = tr[j];
+            out[2 * (base + j) + 1] = ti[j];
+        }
 #else
-    VSTORE(acc_r, out + base);
+        VSTORE(acc_r[k], out + base);
 #endif
+    }
 }
