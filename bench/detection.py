@@ -1,0 +1,172 @@
+"""Detection benchmark on the hand-labelled fj_ipi frames.
+
+Precision, recall and F1 at a centre tolerance of 15 pixels (one-to-one Hungarian matching),
+centre and radius errors of the matched PIs, per frame and overall, and run time per frame.
+Writes bench/results/detection.md and overlay pictures docs/img/detection_*.png.
+
+Run from the repository root::
+
+    PYTHONPATH=. python bench/detection.py
+"""
+
+import argparse
+import datetime
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from ipicl.detect import boxes_from_csv, detect
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "fj_ipi"
+TOLERANCE_PX = 15.0
+
+
+def match(det, gt, tol=TOLERANCE_PX):
+    """One-to-one matching of (K, 3) and (L, 3) arrays (x, y, r): pairs of indices within tol."""
+    if len(det) == 0 or len(gt) == 0:
+        return np.zeros((0, 2), int)
+    dist = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
+    cost = np.where(dist <= tol, dist, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] <= tol
+    return np.stack([rows[ok], cols[ok]], axis=1)
+
+
+def as_array(boxes):
+    return np.array([[b.x_px, b.y_px, b.d_px / 2.0] for b in boxes]).reshape(-1, 3)
+
+
+def frame_stats(det, gt):
+    pairs = match(det, gt)
+    tp = len(pairs)
+    p = tp / len(det) if len(det) else 0.0
+    r = tp / len(gt) if len(gt) else 0.0
+    f1 = 2 * p * r / (p + r) if p + r else 0.0
+    centre = np.hypot(*(det[pairs[:, 0], :2] - gt[pairs[:, 1], :2]).T) if tp else np.zeros(0)
+    radius = det[pairs[:, 0], 2] - gt[pairs[:, 1], 2] if tp else np.zeros(0)
+    return dict(n_gt=len(gt), n_det=len(det), tp=tp, p=p, r=r, f1=f1, centre=centre,
+                radius=radius, pairs=pairs)
+
+
+def overlay(image, gt, det, pairs, path, max_side=900):
+    """Ground truth (red, missed: bright red) vs detections (green, false: yellow), downscaled."""
+    import imageio.v3 as iio
+    from skimage.draw import circle_perimeter
+    from skimage.transform import rescale
+
+    img = np.asarray(image, float)
+    # Square-root stretch up to a high percentile so that PIs near the noise floor show.
+    top = max(np.percentile(img, 99.0), 1.0)
+    grey = (np.clip(img / top, 0, 1) ** 0.5 * 255).astype(np.uint8)
+    rgb = np.stack([grey] * 3, axis=-1)
+    found_gt, true_det = set(pairs[:, 1]), set(pairs[:, 0])
+    for j, (x, y, r) in enumerate(gt):
+        colour = (255, 90, 90) if j in found_gt else (255, 0, 0)
+        for dr in (0, 1):
+            rr, cc = circle_perimeter(int(round(y)), int(round(x)), int(round(r)) + dr,
+                                      shape=grey.shape)
+            rgb[rr, cc] = colour
+    for j, (x, y, r) in enumerate(det):
+        colour = (0, 255, 0) if j in true_det else (255, 255, 0)
+        for dr in (-3, -2):
+            rr, cc = circle_perimeter(int(round(y)), int(round(x)), max(int(round(r)) + dr, 1),
+                                      shape=grey.shape)
+            rgb[rr, cc] = colour
+    scale = min(1.0, max_side / max(rgb.shape[:2]))
+    if scale < 1.0:
+        rgb = (rescale(rgb / 255.0, scale, channel_axis=-1, anti_aliasing=True) * 255
+               ).astype(np.uint8)
+    iio.imwrite(path, rgb, optimize=True)
+
+
+def main(argv=None):
+    import imageio.v3 as iio
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "detection.md")
+    ap.add_argument("--overlays", default="0,3", help="frame indices to draw, comma separated")
+    args = ap.parse_args(argv)
+
+    frames = sorted(args.data.glob("*.png"))
+    if not frames:
+        sys.exit(f"no frames under {args.data}")
+    rows, all_c, all_r = [], [], []
+    totals = dict(n_gt=0, n_det=0, tp=0, time=0.0)
+    draw = {int(s) for s in args.overlays.split(",") if s}
+    for i, png in enumerate(frames):
+        image = iio.imread(png)
+        gt = as_array(boxes_from_csv(png.with_suffix(".csv")))
+        detect(image[:64, :64])  # warm-up (imports, FFT plans) outside the timing
+        t0 = time.perf_counter()
+        boxes = detect(image)
+        dt = time.perf_counter() - t0
+        det = as_array(boxes)
+        s = frame_stats(det, gt)
+        rows.append((png.stem, s, dt))
+        all_c.append(s["centre"])
+        all_r.append(s["radius"])
+        for k in ("n_gt", "n_det", "tp"):
+            totals[k] += s[k]
+        totals["time"] += dt
+        if i in draw:
+            overlay(image, gt[:, :3], det, s["pairs"],
+                    ROOT / "docs" / "img" / f"detection_{png.stem}.png")
+
+    P = totals["tp"] / max(totals["n_det"], 1)
+    R = totals["tp"] / max(totals["n_gt"], 1)
+    F = 2 * P * R / (P + R) if P + R else 0.0
+    c, r = np.concatenate(all_c), np.concatenate(all_r)
+
+    def fmt_err(c, r):
+        return (f"{np.median(c):.2f} | {np.percentile(c, 90):.2f} | {np.median(r):+.2f} | "
+                f"{np.median(np.abs(r)):.2f}")
+
+    lines = [
+        "# Detection benchmark (fj_ipi frames)",
+        "",
+        f"- Date: {datetime.datetime.now().isoformat(timespec='seconds')}",
+        f"- CPU: {platform.processor() or platform.machine()}, "
+        f"{_cpu_name()}; Python {platform.python_version()}, numpy {np.__version__}",
+        f"- Command: `PYTHONPATH=. {Path(sys.executable).name} bench/detection.py`"
+        " (from the repository root)",
+        "- Detector: `ipicl.detect.detect(image)` with default settings (no system, no tuning "
+        "per frame).",
+        f"- Matching: one-to-one (Hungarian), centre tolerance {TOLERANCE_PX:g} px. "
+        "Centre error: distance between matched centres; radius error: detected minus "
+        "labelled radius (labels are hand-drawn circles).",
+        "",
+        "| frame | labelled | detected | matched | precision | recall | F1 | centre err median (px) "
+        "| centre err p90 (px) | radius err median (px) | abs radius err median (px) | time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s, dt in rows:
+        err = fmt_err(s["centre"], s["radius"]) if s["tp"] else "- | - | - | -"
+        lines.append(f"| {name} | {s['n_gt']} | {s['n_det']} | {s['tp']} | {s['p']:.3f} | "
+                     f"{s['r']:.3f} | {s['f1']:.3f} | {err} | {dt:.2f} |")
+    lines.append(f"| **all** | {totals['n_gt']} | {totals['n_det']} | {totals['tp']} | "
+                 f"**{P:.3f}** | **{R:.3f}** | **{F:.3f}** | {fmt_err(c, r)} | "
+                 f"{totals['time'] / len(rows):.2f} (mean) |")
+    lines.append("")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+def _cpu_name():
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,507 @@
+"""Detection of particle images (PIs) in a raw IPI frame, and readers for external detections.
+
+A PI is an out-of-focus disc of roughly uniform size within a frame, crossed by straight
+interference fringes, possibly as dim as the noise, often overlapping its neighbours, over a
+slowly varying background. The detector looks for the one feature all of them share: a circular
+boundary across which the intensity drops from inside to outside.
+
+1. *Fringe filling*: a grey-level morphological closing with a small disc fills the dark fringes
+   (narrower than the PI) while keeping the PI's outer boundary where it is, so a PI becomes a
+   plain disc and fringes cannot split it.
+2. *Edge field*: Gaussian-smoothed gradient, thinned to its ridge along the gradient direction
+   (as in Canny), each edge pixel's strength divided by the local clutter level (the block
+   median of the gradient magnitude, floored by the quantisation noise) and saturated to [0, 1].
+   Saturation makes a dim PI's edge count as much as a bright one's, and lets a bright PI
+   overlapping a dim one add at most its share of the dim one's circumference.
+3. *Circle score*: for each radius, the mean over the circle of the edge field's inward
+   component, computed for all centres at once as one FFT correlation. A linear background
+   gradient and straight fringes cancel around a circle; an isolated noise-free disc scores 1;
+   two overlapping discs each keep the arcs of their boundary that the other does not hide.
+4. *Size prior*: PIs in one frame have similar diameters (similar defocus); a first pass over
+   the whole radius range finds the dominant radius, and the second pass searches around it with
+   the filling and smoothing scaled to it.
+5. Local maxima over centre (with a minimum separation) and radius, sub-pixel refinement by
+   quadratic interpolation, and removal of PIs cut by the frame edge.
+"""
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy import fft as sp_fft
+from scipy import ndimage as ndi
+from scipy import special
+
+from .box import Box
+
+__all__ = ["detect", "boxes_from_csv", "boxes_from_labelme"]
+
+# Defaults: see docs/detection.md for the reasoning behind each value.
+DEFAULT_MIN_RADIUS_PX = 8.0
+DEFAULT_MAX_RADIUS_PX = 64.0
+DEFAULT_THRESHOLD = 0.25
+DEFAULT_SIZE_SPREAD = 0.25
+DEFAULT_MIN_SEPARATION = 0.25
+DEFAULT_EDGE_TOLERANCE = 0.1
+# Relative step between tried radii in the first (size-finding) pass.
+_COARSE_STEP = 0.06
+# Number of strongest circles whose radii set the frame's dominant PI size.
+_SIZE_SAMPLE = 25
+# Fraction of the circle's width the edge ring is spread over (pixels, Gaussian sigma).
+_RING_WIDTH_PX = 1.0
+# Edge strength (in units of the local clutter level) where an edge pixel starts to count, and
+# the span over which its weight rises to 1.
+_EDGE_ONSET = 1.0
+_EDGE_SPAN = 2.0
+
+
+def _check_image(image):
+    arr = np.asarray(image)
+    if arr.ndim != 2:
+        raise ValueError(f"image must be a 2-D array (M, N), got shape {arr.shape}")
+    if arr.size == 0 or min(arr.shape) < 8:
+        raise ValueError(f"image must be at least 8 x 8 pixels, got shape {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+            or arr.dtype == bool):
+        raise ValueError(f"image must hold integers or floats, got dtype {arr.dtype}")
+    img = arr.astype(np.float32)
+    finite = np.isfinite(img)
+    if not finite.any():
+        raise ValueError("image must hold at least one finite value (it is all NaN/inf)")
+    if not finite.all():
+        img = np.where(finite, img, np.median(img[finite])).astype(np.float32)
+    return img
+
+
+def _radius_range(system, min_radius_px, max_radius_px, z_range_m):
+    if system is not None and (min_radius_px is None or max_radius_px is None):
+        if z_range_m is None:
+            z_range_m = getattr(system, "z_range", None)
+        if z_range_m is None:
+            raise ValueError("z_range_m must be given (z_min, z_max in metres) to derive the "
+                             "radius range from system.d_pi(z), or give min_radius_px and "
+                             "max_radius_px")
+        try:
+            pitch = float(system.pixel_pitch)
+            z = np.linspace(float(z_range_m[0]), float(z_range_m[1]), 33)
+            r = np.array([float(system.d_pi(zi)) for zi in z]) / (2.0 * pitch)
+        except (AttributeError, TypeError) as exc:
+            raise ValueError("system must provide d_pi(z) (metres) and pixel_pitch (metres): "
+                             f"{exc}") from None
+        if not (np.all(np.isfinite(r)) and pitch > 0):
+            raise ValueError("system.d_pi(z) / (2 system.pixel_pitch) must be finite and > 0")
+        # 10 % margin: PI edges are blurred and d_pi is a geometric estimate.
+        min_radius_px = r.min() / 1.1 if min_radius_px is None else min_radius_px
+        max_radius_px = r.max() * 1.1 if max_radius_px is None else max_radius_px
+    lo = DEFAULT_MIN_RADIUS_PX if min_radius_px is None else float(min_radius_px)
+    hi = DEFAULT_MAX_RADIUS_PX if max_radius_px is None else float(max_radius_px)
+    if not (math.isfinite(lo) and lo >= 3.0):
+        raise ValueError(f"min_radius_px must be >= 3 pixels, got {lo!r}")
+    if not (math.isfinite(hi) and hi >= lo):
+        raise ValueError(f"max_radius_px must be >= min_radius_px ({lo:g} pixels), got {hi!r}")
+    return lo, hi
+
+
+def _check_fraction(name, value, lo, hi):
+    value = float(value)
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {value!r}")
+    return value
+
+
+def _block_median(a, block):
+    """Median of ``a`` over ``block`` x ``block`` tiles, bilinearly interpolated back to (M, N)."""
+    m, n = a.shape
+    bm, bn = -(-m // block), -(-n // block)
+    tiles = np.pad(a, ((0, bm * block - m), (0, bn * block - n)), mode="reflect")
+    tiles = tiles.reshape(bm, block, bn, block).transpose(0, 2, 1, 3).reshape(bm, bn, -1)
+    med = np.median(tiles, axis=-1)
+    rows = (np.arange(m) + 0.5) / block - 0.5
+    cols = (np.arange(n) + 0.5) / block - 0.5
+    return ndi.map_coordinates(med, np.meshgrid(rows, cols, indexing="ij", sparse=False),
+                               order=1, mode="nearest").astype(np.float32)
+
+
+def _quantisation_step(img):
+    """Smallest grey-level step the frame can represent (0 for continuous-valued frames)."""
+    values = np.unique(img[::3, ::3])
+    if values.size < 2:
+        return 0.0
+    return float(np.median(np.diff(values)[:64]))
+
+
+def _edge_field(img, fill_px, sigma, floor):
+    """Thinned, clutter-normalised, saturated gradient field (vx, vy) of shape (M, N)."""
+    if fill_px >= 1:
+        img = ndi.grey_closing(img, footprint=_disk(fill_px))
+    gy = ndi.gaussian_filter(img, sigma, order=(1, 0))
+    gx = ndi.gaussian_filter(img, sigma, order=(0, 1))
+    mag = np.hypot(gx, gy)
+    safe = np.maximum(mag, np.finfo(np.float32).tiny)
+    ux, uy = gx / safe, gy / safe
+    # Thin to the ridge of |g| across the edge, so the edge is one pixel wide whatever its
+    # contrast (a saturated wide edge would smear the radius).
+    rows, cols = np.indices(mag.shape, dtype=np.float32)
+    ahead = ndi.map_coordinates(mag, [rows + uy, cols + ux], order=1, mode="nearest")
+    behind = ndi.map_coordinates(mag, [rows - uy, cols - ux], order=1, mode="nearest")
+    ridge = (mag >= ahead) & (mag > behind)
+    block = int(max(16, round(8 * sigma * 4)))
+    clutter = np.maximum(_block_median(mag, block), floor)
+    weight = np.clip((mag / clutter - _EDGE_ONSET) / _EDGE_SPAN, 0.0, 1.0) * ridge
+    return (weight * ux).astype(np.float32), (weight * uy).astype(np.float32)
+
+
+def _disk(radius):
+    r = int(radius)
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return (xx * xx + yy * yy) <= radius * radius + 1e-9
+
+
+class _CircleScorer:
+    """Mean inward edge component over circles of given radii, for every centre, via FFT."""
+
+    def __init__(self, img, fill_px, sigma, floor, pad):
+        self.pad = pad
+        padded = np.pad(img, pad, mode="edge")
+        vx, vy = _edge_field(padded, fill_px, sigma, floor)
+        m, n = padded.shape
+        self.shape = (m, n)
+        ky = sp_fft.fftfreq(m).astype(np.float32)[:, None]
+        kx = sp_fft.rfftfreq(n).astype(np.float32)[None, :]
+        self.k = np.hypot(kx, ky)
+        self.k[0, 0] = 1.0
+        # Fourier transform of the inward unit normal on a circle of radius r is
+        # 2 pi r i J1(2 pi r k) k_hat; dividing by 2 pi r gives the mean over the circle.
+        self.proj = (-1j * (kx * sp_fft.rfft2(vx, workers=-1) + ky * sp_fft.rfft2(vy, workers=-1))
+                     / self.k).astype(np.complex64)
+        self.proj[0, 0] = 0.0
+        self.blur = np.exp(-2.0 * np.pi ** 2 * _RING_WIDTH_PX ** 2 * self.k ** 2)
+        self.norm = 1.0
+
+    def __call__(self, radius):
+        filt = (special.j1(2.0 * np.pi * radius * self.k) * self.blur).astype(np.float32)
+        out = sp_fft.irfft2(filt * self.proj, s=self.shape, workers=-1)
+        p = self.pad
+        return (out[p:self.shape[0] - p, p:self.shape[1] - p] / self.norm).astype(np.float32)
+
+
+def _calibration(radius, fill_px, sigma):
+    """Score of an isolated noise-free disc: the value the scores are divided by."""
+    size = int(2 * radius + 8 * sigma + 16)
+    yy, xx = np.indices((size, size))
+    c = (size - 1) / 2.0
+    disc = (((yy - c) ** 2 + (xx - c) ** 2) <= radius ** 2).astype(np.float32)
+    scorer = _CircleScorer(disc, fill_px, sigma, floor=1e-3, pad=4)
+    return float(scorer(radius)[int(c), int(c)])
+
+
+def _scales(radius):
+    """Fringe-filling disc radius and smoothing sigma (pixels) for PIs of ``radius`` pixels."""
+    # Fringes are assumed narrower than about a quarter of the PI radius (at least ~4 fringes
+    # across the PI); a closing disc of radius r/7.5 fills dark fringes up to ~r/4 wide.
+    return int(round(radius / 7.5)), max(1.0, radius / 15.0)
+
+
+def _score_volume(img, radii, floor):
+    """Scores of shape (len(radii), M, N), with scales set by the median radius."""
+    fill_px, sigma = _scales(float(np.median(radii)))
+    pad = int(max(radii) + 4 * sigma + 2)
+    scorer = _CircleScorer(img, fill_px, sigma, floor, pad)
+    scorer.norm = _calibration(float(np.median(radii)), fill_px, sigma)
+    return np.stack([scorer(r) for r in radii])
+
+
+def _dominant_radius(img, lo, hi, threshold, floor):
+    """Score-weighted mode of the radius of confident circles over [lo, hi] (pixels)."""
+    n = max(2, int(math.ceil(math.log(hi / lo) / _COARSE_STEP)) + 1)
+    radii = np.geomspace(lo, hi, n)
+    best_score = np.full(img.shape, -np.inf, np.float32)
+    best_r = np.zeros(img.shape, np.float32)
+    # One octave at a time so that filling and smoothing follow the radius.
+    edges = [lo]
+    while edges[-1] * 2.0 < hi:
+        edges.append(edges[-1] * 2.0)
+    edges.append(hi * (1 + 1e-9))
+    for a, b in zip(edges[:-1], edges[1:]):
+        sel = radii[(radii >= a) & (radii < b)]
+        if sel.size == 0:
+            continue
+        vol = _score_volume(img, sel, floor)
+        idx = vol.argmax(axis=0)
+        top = np.take_along_axis(vol, idx[None], axis=0)[0]
+        better = top > best_score
+        best_score[better] = top[better]
+        best_r[better] = sel[idx][better]
+    peaks = _peaks(best_score, max(2, int(lo * DEFAULT_MIN_SEPARATION)), threshold)
+    if len(peaks) < 3:
+        return None
+    w = best_score[peaks[:, 0], peaks[:, 1]]
+    r = best_r[peaks[:, 0], peaks[:, 1]]
+    # A circle lying inside a larger one of comparable score is texture of that PI (fringes,
+    # glare points), not a PI of its own: it must not pull the size estimate down.
+    dist = np.hypot(*(peaks[:, None, :] - peaks[None, :, :]).transpose(2, 0, 1))
+    inside = (dist + r[:, None] <= r[None, :] * 1.05) & (w[None, :] >= 0.8 * w[:, None])
+    np.fill_diagonal(inside, False)
+    keep = ~inside.any(axis=1)
+    if keep.sum() < 3:
+        return None
+    w, r = w[keep], r[keep]
+    # The clearest circles set the size: clutter gives many weak circles at small radii, so
+    # take the score-weighted median radius of the strongest few.
+    top = np.argsort(-w, kind="stable")[:_SIZE_SAMPLE]
+    w, r = w[top], r[top]
+    order = np.argsort(r)
+    cum = np.cumsum(w[order])
+    return float(r[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+def _peaks(score, min_distance, threshold):
+    """Local maxima (row, col) of ``score`` above ``threshold``, at least min_distance apart."""
+    size = 2 * int(min_distance) + 1
+    local_max = score == ndi.maximum_filter(score, size=size, mode="nearest")
+    rows, cols = np.nonzero(local_max & (score >= threshold))
+    order = np.argsort(-score[rows, cols], kind="stable")
+    rows, cols = rows[order], cols[order]
+    # Plateaus give several equal maxima in one window: keep the first (strongest) of each.
+    kept = []
+    taken = np.zeros(score.shape, bool)
+    for r, c in zip(rows, cols):
+        if taken[r, c]:
+            continue
+        kept.append((r, c))
+        taken[max(r - min_distance, 0):r + min_distance + 1,
+              max(c - min_distance, 0):c + min_distance + 1] = True
+    return np.array(kept, dtype=int).reshape(-1, 2)
+
+
+def _parabola_offset(fm, f0, fp):
+    den = fm - 2.0 * f0 + fp
+    if den >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (fm - fp) / den, -0.5, 0.5))
+
+
+def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
+           threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
+           min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE):
+    """Find the particle images (PIs) in one camera frame.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Raw frame, any integer or float dtype; NaN/inf pixels are replaced by the median.
+    system : object, optional
+        Optical system giving the expected PI size: ``system.d_pi(z)`` (PI diameter on the
+        sensor in metres at depth ``z`` in metres) and ``system.pixel_pitch`` (metres). Used
+        only for the radius bounds not given explicitly, over ``z_range_m`` (or
+        ``system.z_range``), with a 10 % margin.
+    min_radius_px, max_radius_px : float, optional
+        Range of PI radii to search (pixels). Default 8 and 64 pixels (PI diameters 16 to 128
+        pixels). ``min_radius_px >= 3``, ``max_radius_px >= min_radius_px``.
+    z_range_m : tuple of float, optional
+        (z_min, z_max) depth range (metres) over which ``system.d_pi`` is evaluated.
+    threshold : float, optional
+        Minimum circle score in [0, 1]: the fraction of the circumference over which a clear
+        inward intensity drop is seen (1 for an isolated clean disc). Default 0.25.
+    size_spread : float or None, optional
+        PIs within a frame are assumed to have radii within a factor ``1 + size_spread`` of
+        the frame's dominant radius (found in a first pass). Default 0.25; ``None`` searches
+        the whole radius range with no size prior. In [0.05, 10].
+    min_separation : float, optional
+        Smallest centre distance between two PIs, as a fraction of the dominant radius.
+        Default 0.25 (two PIs may overlap by most of their area). In [0.05, 2].
+    edge_tolerance : float, optional
+        PIs whose disc extends beyond the frame by more than this fraction of their radius
+        are dropped (they are incomplete). Default 0.1; use a large value to keep them all.
+        In [0, 2].
+
+    Returns
+    -------
+    list of Box
+        One box per PI, strongest first; ``score`` is the circle score clipped to [0, 1].
+
+    Raises
+    ------
+    ValueError
+        If ``image`` is not a non-empty 2-D numeric array with a finite value, or a setting is
+        out of its allowed range (the message names it and the range).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from ipicl.detect import detect
+    >>> yy, xx = np.indices((160, 200))
+    >>> frame = 40.0 * (((xx - 90.0) ** 2 + (yy - 70.0) ** 2) < 25.0 ** 2)
+    >>> [(round(b.x_px), round(b.y_px), round(b.d_px)) for b in detect(frame)]
+    [(90, 70, 50)]
+    """
+    img = _check_image(image)
+    lo, hi = _radius_range(system, min_radius_px, max_radius_px, z_range_m)
+    threshold = _check_fraction("threshold", threshold, 0.0, 1.0)
+    min_separation = _check_fraction("min_separation", min_separation, 0.05, 2.0)
+    edge_tolerance = _check_fraction("edge_tolerance", edge_tolerance, 0.0, 2.0)
+    if size_spread is not None:
+        size_spread = _check_fraction("size_spread", size_spread, 0.05, 10.0)
+
+    q = _quantisation_step(img)
+    span = float(np.ptp(img))
+    if span == 0.0:
+        return []
+
+    def floor(sigma):
+        # Gradient noise of a quantised image after Gaussian-derivative smoothing: step/sqrt(12)
+        # times the filter's white-noise gain 1/(sqrt(8 pi) sigma^2); never exactly zero.
+        return max(q / math.sqrt(12.0), 1e-6 * span) / (math.sqrt(8.0 * math.pi) * sigma ** 2)
+
+    r0 = None
+    if size_spread is not None and hi > lo * (1 + size_spread) ** 2:
+        r0 = _dominant_radius(img, lo, hi, threshold, floor(_scales(lo)[1]))
+    if r0 is not None:
+        lo, hi = max(lo, r0 / (1 + size_spread)), min(hi, r0 * (1 + size_spread))
+    # Radius steps of at most one pixel: finer than the ring width, so no circle falls between.
+    radii = np.linspace(lo, hi, max(3, int(math.ceil(hi - lo)) + 1))
+    vol = _score_volume(img, radii, floor(_scales(float(np.median(radii)))[1]))
+    idx = vol.argmax(axis=0)
+    best = np.take_along_axis(vol, idx[None], axis=0)[0]
+    r_ref = float(np.median(radii))
+    peaks = _peaks(best, max(1, int(round(min_separation * r_ref))), threshold)
+
+    m, n = img.shape
+    boxes = []
+    for row, col in peaks:
+        k = idx[row, col]
+        r = radii[k]
+        if 0 < k < len(radii) - 1:
+            r += _parabola_offset(vol[k - 1, row, col], vol[k, row, col],
+                                  vol[k + 1, row, col]) * (radii[1] - radii[0])
+        sl = vol[k]
+        dy = (_parabola_offset(sl[row - 1, col], sl[row, col], sl[row + 1, col])
+              if 0 < row < m - 1 else 0.0)
+        dx = (_parabola_offset(sl[row, col - 1], sl[row, col], sl[row, col + 1])
+              if 0 < col < n - 1 else 0.0)
+        x, y = col + dx, row + dy
+        outside = max(r - x, r - y, x + r - (n - 1), y + r - (m - 1))
+        if outside > edge_tolerance * r:
+            continue
+        boxes.append(Box(x, y, 2.0 * r, score=float(np.clip(best[row, col], 0.0, 1.0))))
+    return boxes
+
+
+def _box_from_values(path, line, x, y, d):
+    try:
+        return Box(float(x), float(y), float(d))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: line {line}: {exc}") from None
+
+
+def boxes_from_csv(path):
+    """Read PI boxes from a CSV file with a header row.
+
+    Parameters
+    ----------
+    path : str or Path
+        CSV file with columns ``x_px, y_px, d_px`` (centre column, row and diameter, pixels),
+        or ``x_px, y_px, radius_px``; other columns are ignored.
+
+    Returns
+    -------
+    list of Box
+        One box per data row, in file order, with ``score`` 1.
+
+    Raises
+    ------
+    ValueError
+        If the file has no header, lacks the columns, or a value is not a finite number
+        (diameter or radius must be > 0); the message names the file and line.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from ipicl.detect import boxes_from_csv
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "boxes.csv"
+    >>> _ = p.write_text("x_px,y_px,radius_px\\n10.5,20,30\\n")
+    >>> boxes_from_csv(p)
+    [Box(x_px=10.5, y_px=20.0, d_px=60.0, score=1.0)]
+    """
+    path = Path(path)
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        fields = [f.strip() for f in (reader.fieldnames or [])]
+        if not fields:
+            raise ValueError(f"{path}: empty file, expected a header x_px,y_px,d_px")
+        reader.fieldnames = fields
+        if "x_px" not in fields or "y_px" not in fields or not (
+                "d_px" in fields or "radius_px" in fields):
+            raise ValueError(f"{path}: header must hold x_px, y_px and d_px (or radius_px), "
+                             f"got {fields}")
+        boxes = []
+        for line, row in enumerate(reader, start=2):
+            if "d_px" in fields:
+                d = row["d_px"]
+            else:
+                try:
+                    d = 2.0 * float(row["radius_px"])
+                except (TypeError, ValueError):
+                    raise ValueError(f"{path}: line {line}: radius_px must be a number, got "
+                                     f"{row['radius_px']!r}") from None
+            boxes.append(_box_from_values(path, line, row["x_px"], row["y_px"], d))
+    return boxes
+
+
+def boxes_from_labelme(path):
+    """Read PI boxes from a labelme JSON file of circle shapes.
+
+    Parameters
+    ----------
+    path : str or Path
+        labelme JSON with a ``shapes`` list; each shape with ``shape_type`` ``"circle"`` has
+        two ``points``: the centre and a point on the circle (x = column, y = row, pixels).
+        Shapes of other types are ignored.
+
+    Returns
+    -------
+    list of Box
+        One box per circle, in file order, with ``score`` 1.
+
+    Raises
+    ------
+    ValueError
+        If the file is not JSON, has no ``shapes`` list, or a circle does not have two
+        distinct finite points.
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> from ipicl.detect import boxes_from_labelme
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "frame.json"
+    >>> shape = {"shape_type": "circle", "points": [[100, 50], [130, 50]]}
+    >>> _ = p.write_text(json.dumps({"shapes": [shape]}))
+    >>> boxes_from_labelme(p)
+    [Box(x_px=100.0, y_px=50.0, d_px=60.0, score=1.0)]
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON: {exc}") from None
+    shapes = doc.get("shapes") if isinstance(doc, dict) else None
+    if not isinstance(shapes, list):
+        raise ValueError(f"{path}: expected a labelme document with a 'shapes' list")
+    boxes = []
+    for i, shape in enumerate(shapes):
+        if not isinstance(shape, dict) or shape.get("shape_type") != "circle":
+            continue
+        pts = shape.get("points")
+        try:
+            (cx, cy), (px, py) = [(float(a), float(b)) for a, b in pts]
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: shape {i}: a circle needs two points [[x, y], [x, y]], "
+                             f"got {pts!r}") from None
+        radius = math.hypot(px - cx, py - cy)
+        if not (math.isfinite(radius) and radius > 0):
+            raise ValueError(f"{path}: shape {i}: circle radius must be finite and > 0 "
+                             f"(centre and rim points coincide or are not finite)")
+        boxes.append(Box(cx, cy, 2.0 * radius))
+    return boxes
