@@ -2,11 +2,13 @@
 
 from . import optics, presets
 from .box import Box
+from . import baseline
 from .optics import Layer, OpticalSystem
+from .fit import fit_particle
 from .render import render
 from .scene import Emitters, Particles, Tracers
 
 __version__ = "0.1.0"
 
-__all__ = ["Box", "Emitters", "Layer", "OpticalSystem", "Particles", "Tracers",
-           "optics", "presets", "render", "__version__"]
+__all__ = ["Box", "Emitters", "Layer", "OpticalSystem", "Particles", "Tracers", "baseline",
+           "fit_particle", "optics", "presets", "render", "__version__"]

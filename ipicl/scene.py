@@ -3,12 +3,14 @@
 Both turn into :class:`Emitters`, the renderer's input: point sources in the particle's medium
 with a position (m), a complex amplitude and a group (the particle they belong to).
 
-Particles: each bubble or droplet contributes its glare points (:mod:`ipicl.scattering`) at
-``x_p + w d / 2`` along the scattering-plane direction (x), in the plane through the particle
-centre, with the glare-point amplitude times the phase of the illuminating plane wave at the
-particle. The laser travels in the x-z plane at ``theta_0`` to the line of sight, i.e. along
-``(sin theta_0, 0, -cos theta_0)`` (z points away from the camera); its phase
-``k n (x sin theta_0 - z cos theta_0)`` (~1e5 rad) is reduced modulo 2 pi in float64 here.
+Particles: the laser travels in the x-z plane at ``theta_0`` to the line of sight, along
+``(sin theta_0, 0, -cos theta_0)`` (z points away from the camera), so the scattering angle of a
+particle grows with x (``OpticalSystem.scattering_angle_at``) and the direction e_theta in which
+the viewing direction turns as theta grows is -x. Each bubble or droplet contributes its glare
+points (:mod:`ipicl.scattering`, positions ``w`` along e_theta in radii) at ``x_p - w d / 2``,
+in the plane through the particle centre, with the glare-point amplitude times the phase of the
+illuminating wave at the particle, ``k n (x sin theta_0 - z cos theta_0)`` (~1e5 rad), which is
+reduced modulo 2 pi in float64 here.
 """
 
 from dataclasses import dataclass
@@ -184,7 +186,7 @@ class Particles:
         amp = amp * np.exp(1j * phase)[:, None]
         rows, cols = np.nonzero(valid)
         return Emitters(
-            x=self.x[rows] + w[rows, cols] * self.d[rows] / 2,
+            x=self.x[rows] - w[rows, cols] * self.d[rows] / 2,
             y=self.y[rows],
             z=self.z[rows],
             amplitude=amp[rows, cols],

@@ -1,0 +1,458 @@
+"""The inverse problem for one particle (paper section 4.2, extended), driven by nlopt.
+
+Starting from a detection box:
+
+1. initial guess: z from the box's PI diameter (``system.z_from_d_pi``), (x, y) from its centre
+   (``system.from_pixels``); bounds from the box uncertainty (centre and diameter +- u pixels);
+2. global diameter search over [d_min, d_max] on ``P_dia`` at the initial position (the Fourier
+   magnitude does not care about the exact position): a uniform grid whose best local minima are
+   refined by bounded 1-D searches (default), or nlopt's DIRECT-L (``global_search="direct"``);
+3. stage 1: bounded local search of (x, y, z, d) on ``P_pos`` (no-interference image, eq. 27);
+4. stage 2: bounded local search of (z, d) on ``P_pos + P_dia`` with (x, y) fixed (the paper's
+   last step);
+5. stage 3 (``polish=True``, beyond the paper): ``P_pos`` of the image *with* interference plus
+   ``P_dia``, on all four parameters. Its minimum is the exact parameters of a noise-free model
+   image, where ``P_pos`` of the fringe-free image is biased along the z-d valley of constant fringe
+   frequency; but it has local minima one fringe-phase period apart in d (0.36 um for the bubble
+   preset), so a scan over d at that resolution picks the branch before the local search;
+6. uncertainty: the standard deviation of the final stage restarted from perturbed starts.
+
+Every parameter is scaled to [0, 1] between its bounds before it reaches nlopt, so one step and
+one tolerance fit all four. Snippets are rendered on the frame's own pixel grid (``window=``), so
+a particle near the frame edge is fitted with what the frame shows of it.
+"""
+
+from dataclasses import dataclass, field
+import time
+
+import numpy as np
+
+from . import mismatch
+from .render import render
+from .scene import Particles
+
+__all__ = ["fit_particle", "ParticleFit", "FitSettings", "LOCAL_ALGORITHMS"]
+
+LOCAL_ALGORITHMS = ("bobyqa", "sbplx", "cobyla", "neldermead")
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Settings of :func:`fit_particle` (all keyword arguments of it).
+
+    Parameters
+    ----------
+    d_range : (float, float)
+        Diameter search interval (m), default 20-300 um.
+    side : {1, -1}
+        Side of focus of the particles (1: beyond the focal plane).
+    global_search : {"grid", "direct"}
+        Global diameter search: a uniform grid of ``grid_steps`` diameters with refinement of its
+        ``grid_candidates`` best local minima, or DIRECT-L with ``direct_evals`` evaluations.
+    grid_steps, grid_candidates, direct_evals : int
+        Budgets of the global search.
+    local_algorithm : str
+        nlopt local optimiser: one of ``LOCAL_ALGORITHMS``.
+    xtol : float
+        Relative tolerance on the scaled parameters.
+    stage1_evals, stage2_evals : int
+        Evaluation budgets of the two local stages.
+    polish : bool
+        Run stage 3 (interference image on all four parameters).
+    polish_scan_um : float
+        Half-width (um) of the fringe-branch scan in d before stage 3.
+    polish_evals : int
+        Evaluation budget of each stage-3 local search.
+    ensemble : int
+        Perturbed restarts of the final stage for the uncertainty (0: none).
+    pad : int
+        Zero padding of the diameter functional's FFT.
+    observable : {"intensity", "modulus"}
+        What the frame holds: a camera's intensity (default) or the field modulus of the paper.
+    precision, backend, queue, terms
+        Passed to :func:`ipicl.render`.
+    seed : int
+        Seed of the ensemble perturbations.
+    """
+
+    d_range: tuple = (20e-6, 300e-6)
+    side: int = 1
+    global_search: str = "grid"
+    grid_steps: int = 60
+    grid_candidates: int = 2
+    direct_evals: int = 100
+    local_algorithm: str = "bobyqa"
+    xtol: float = 1e-4
+    stage1_evals: int = 80
+    stage2_evals: int = 60
+    polish: bool = True
+    polish_scan_um: float = 1.5
+    polish_evals: int = 80
+    ensemble: int = 1
+    pad: int = 2
+    observable: str = "intensity"
+    precision: str = "double"
+    backend: object = "numpy"
+    queue: object = None
+    terms: int = 10
+    seed: int = 0
+
+    def __post_init__(self):
+        lo, hi = self.d_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+            raise ValueError(f"d_range must be (d_min, d_max) with 0 < d_min < d_max (m), got {self.d_range!r}")
+        if self.local_algorithm not in LOCAL_ALGORITHMS:
+            raise ValueError(f"local_algorithm must be one of {LOCAL_ALGORITHMS}, got {self.local_algorithm!r}")
+        if self.observable not in ("intensity", "modulus"):
+            raise ValueError(f"observable must be 'intensity' or 'modulus', got {self.observable!r}")
+        if self.global_search not in ("grid", "direct"):
+            raise ValueError(f"global_search must be 'grid' or 'direct', got {self.global_search!r}")
+        for name in ("direct_evals", "stage1_evals", "stage2_evals", "grid_steps", "grid_candidates",
+                     "polish_evals"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.ensemble < 0:
+            raise ValueError(f"ensemble must be >= 0, got {self.ensemble!r}")
+        if not 0 <= self.polish_scan_um <= 50:
+            raise ValueError(f"polish_scan_um must be in [0, 50] um, got {self.polish_scan_um!r}")
+
+
+@dataclass
+class ParticleFit:
+    """Result of :func:`fit_particle`.
+
+    Attributes
+    ----------
+    x, y, z, d : float
+        Fitted centre (m) and diameter (m).
+    status : str
+        ``"ok"``; ``"at_bound"`` (a parameter ended on its bound: the box uncertainty may be too
+        small); ``"poor_fit"`` (SSIM below 0.3: wrong model or not a particle); ``"failed"``
+        (the optimiser or the model failed; parameters are the initial guess).
+    uncertainty : dict
+        Standard deviation of x, y, z, d (m) over perturbed restarts (nan when ``ensemble=0``).
+    mismatch : dict
+        Final ``position`` (P_pos, no interference), ``diameter`` (P_dia), ``coherent`` (P_pos of
+        the image with interference) and ``total`` (P_pos + P_dia).
+    evaluations : int
+        Forward-model evaluations.
+    seconds : float
+        Wall time.
+    initial : dict
+        Initial guess from the box, and the global search's diameter.
+    message : str
+        Why the status is not "ok".
+    """
+
+    x: float
+    y: float
+    z: float
+    d: float
+    status: str
+    uncertainty: dict
+    mismatch: dict
+    evaluations: int
+    seconds: float
+    initial: dict = field(default_factory=dict)
+    message: str = ""
+
+    @property
+    def particles(self):
+        """The fit as a one-particle :class:`~ipicl.scene.Particles`."""
+        return Particles(self.x, self.y, self.z, self.d)
+
+
+def _check_image(image):
+    img = np.asarray(image)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"image must be a non-empty 2-D array, got shape {img.shape}")
+    if img.dtype.kind not in "biuf":
+        raise ValueError(f"image must be real numbers, got dtype {img.dtype}")
+    img = img.astype(np.float64)
+    if not np.all(np.isfinite(img)):
+        raise ValueError("image must be finite (no NaN or inf pixels): mask bad pixels before fitting")
+    return img
+
+
+class _Problem:
+    """Snippet, bounds and objective functions of one particle."""
+
+    def __init__(self, image, system, box, u, st):
+        self.system = system
+        self.st = st
+        self.shape = image.shape
+        rows, cols = image.shape
+        if not (-0.5 <= box.x_px <= cols - 0.5 and -0.5 <= box.y_px <= rows - 0.5):
+            raise ValueError(f"box centre ({box.x_px}, {box.y_px}) lies outside the image of shape {image.shape}")
+        pitch = system.pixel_pitch
+        d_lo_px, d_hi_px = max(box.d_px - u, 1.0), box.d_px + u
+        self.z0 = system.z_from_d_pi(box.d_px * pitch, side=st.side)
+        zb = sorted(system.z_from_d_pi(np.array([d_lo_px, d_hi_px]) * pitch, side=st.side))
+        x0, y0 = system.from_pixels(box.x_px, box.y_px, self.z0, image.shape)
+        xa, ya = system.from_pixels(box.x_px - u, box.y_px - u, self.z0, image.shape)
+        xb, yb = system.from_pixels(box.x_px + u, box.y_px + u, self.z0, image.shape)
+        self.x0, self.y0 = float(x0), float(y0)
+        self.lower = np.array([min(xa, xb), min(ya, yb), zb[0], st.d_range[0]], dtype=np.float64)
+        self.upper = np.array([max(xa, xb), max(ya, yb), zb[1], st.d_range[1]], dtype=np.float64)
+        half = int(np.ceil(0.5 * d_hi_px * 1.15 + u + 3))
+        r0 = max(0, int(np.floor(box.y_px)) - half)
+        c0 = max(0, int(np.floor(box.x_px)) - half)
+        r1 = min(rows, int(np.floor(box.y_px)) + half + 1)
+        c1 = min(cols, int(np.floor(box.x_px)) + half + 1)
+        if r1 - r0 < 7 or c1 - c0 < 7:
+            raise ValueError("the box leaves fewer than 7 x 7 pixels of the image to fit")
+        self.window = (r0, c0, r1 - r0, c1 - c0)
+        self.obs = image[r0:r1, c0:c1]
+        if self.obs.max() == self.obs.min():
+            raise ValueError("the image is constant inside the box: nothing to fit")
+        self.obs_spec = mismatch.spectrum(self.obs, st.pad)
+        self.evals = 0
+
+    def _render(self, p, mode):
+        x, y, z, d = p
+        self.evals += 1
+        img = render(self.system, Particles(x, y, z, d), self.shape, mode=mode, window=self.window,
+                     precision=self.st.precision, backend=self.st.backend, queue=self.st.queue,
+                     terms=self.st.terms)
+        if self.st.observable == "modulus" and mode == "intensity":
+            return np.sqrt(img)
+        return img
+
+    def p_pos(self, p):
+        mode = "incoherent_intensity" if self.st.observable == "intensity" else "incoherent_modulus"
+        return mismatch.position_mismatch(self._render(p, mode), self.obs)
+
+    def p_dia(self, p):
+        return mismatch.diameter_mismatch(self._render(p, "intensity"), self.obs, self.st.pad, self.obs_spec)
+
+    def p_coherent(self, p):
+        """P_pos of the image with interference plus P_dia, from one render."""
+        img = self._render(p, "intensity")
+        return (mismatch.position_mismatch(img, self.obs)
+                + mismatch.diameter_mismatch(img, self.obs, self.st.pad, self.obs_spec))
+
+
+def _nlopt_algorithm(name, dim):
+    import nlopt
+
+    return {"bobyqa": nlopt.LN_BOBYQA, "sbplx": nlopt.LN_SBPLX, "cobyla": nlopt.LN_COBYLA,
+            "neldermead": nlopt.LN_NELDERMEAD}[name]
+
+
+def _minimise(fun, x0, lower, upper, algorithm, maxeval, xtol, global_search=False):
+    """Bounded minimisation on parameters scaled to [0, 1]; returns (x, f)."""
+    import nlopt
+
+    lower = np.asarray(lower, float)
+    upper = np.asarray(upper, float)
+    span = upper - lower
+    dim = lower.size
+    best = {"f": np.inf, "x": np.clip(np.asarray(x0, float), lower, upper)}
+
+    def wrapped(s, grad):
+        x = lower + span * np.clip(s, 0, 1)
+        f = float(fun(x))
+        if not np.isfinite(f):
+            f = 1e3
+        if f < best["f"]:
+            best.update(f=f, x=x)
+        return f
+
+    opt = nlopt.opt(nlopt.GN_DIRECT_L if global_search else _nlopt_algorithm(algorithm, dim), dim)
+    opt.set_lower_bounds(np.zeros(dim))
+    opt.set_upper_bounds(np.ones(dim))
+    opt.set_min_objective(wrapped)
+    opt.set_maxeval(int(maxeval))
+    if not global_search:
+        opt.set_xtol_rel(xtol)
+        opt.set_initial_step(np.full(dim, 0.1))
+    s0 = np.clip((best["x"] - lower) / span, 0, 1)
+    try:
+        opt.optimize(s0)
+    except (nlopt.RoundoffLimited, nlopt.ForcedStop):
+        pass
+    return best["x"], best["f"]
+
+
+def _global_diameter(prob, st):
+    lo, hi = st.d_range
+    base = np.array([prob.x0, prob.y0, prob.z0])
+
+    def f(d):
+        return prob.p_dia(np.r_[base, d])
+
+    if st.global_search == "direct":
+        d, _ = _minimise(lambda v: f(v[0]), [0.5 * (lo + hi)], [lo], [hi], None, st.direct_evals, None,
+                         global_search=True)
+        return float(d[0])
+    ds = np.linspace(lo, hi, st.grid_steps)
+    vals = np.array([f(d) for d in ds])
+    interior = np.r_[True, vals[1:] < vals[:-1]] & np.r_[vals[:-1] <= vals[1:], True]
+    minima = np.nonzero(interior)[0]
+    minima = minima[np.argsort(vals[minima])][:st.grid_candidates]
+    step = ds[1] - ds[0] if ds.size > 1 else hi - lo
+    best_d, best_f = ds[minima[0]], vals[minima[0]]
+    for i in minima:
+        a, b = max(lo, ds[i] - step), min(hi, ds[i] + step)
+        d, fd = _minimise(lambda v: f(v[0]), [ds[i]], [a], [b], "bobyqa", 20, 1e-5)
+        if fd < best_f:
+            best_d, best_f = d[0], fd
+    return float(best_d)
+
+
+def _fringe_period(system, d):
+    """Change of d (m) that turns the fringe phase by one period (relative glare-point phase)."""
+    from .scattering import glare_points
+
+    h = 1e-9
+    g1, g2 = glare_points(system, d), glare_points(system, d + h)
+    if g1.amplitude.size < 2 or g2.amplitude.size != g1.amplitude.size:
+        return None
+    i, j = np.argsort(-np.abs(g1.amplitude))[:2]
+    rel = lambda g: g.amplitude[i] * np.conj(g.amplitude[j])  # noqa: E731
+    rate = np.angle(rel(g2) * np.conj(rel(g1))) / h
+    return abs(2 * np.pi / rate) if rate != 0 else None
+
+
+def _polish(prob, st, p2):
+    """Stage 3: pick the fringe branch in d by a scan, then a local search on all four parameters."""
+    system = prob.system
+    period = _fringe_period(system, p2[3])
+    lo_all, hi_all = prob.lower.copy(), prob.upper.copy()
+    if period is None or st.polish_scan_um == 0:
+        starts = [p2]
+    else:
+        half = st.polish_scan_um * 1e-6
+        ds = p2[3] + np.arange(-half, half + 1e-15, period / 4)
+        ds = ds[(ds >= lo_all[3]) & (ds <= hi_all[3])]
+        vals = np.array([prob.p_coherent(np.r_[p2[:3], d]) for d in ds]) if ds.size else np.array([])
+        order = np.argsort(vals)[:2]
+        starts = [np.r_[p2[:3], ds[k]] for k in order] or [p2]
+    width = period / 3 if period else 0.5e-6
+
+    def local(start):
+        lo, hi = lo_all.copy(), hi_all.copy()
+        lo[3] = max(lo_all[3], start[3] - width)
+        hi[3] = min(hi_all[3], start[3] + width)
+        return _minimise(prob.p_coherent, np.clip(start, lo, hi), lo, hi, st.local_algorithm, st.polish_evals, st.xtol)
+
+    best_p, best_f = p2, prob.p_coherent(p2)
+    for start in starts:
+        p, fp = local(start)
+        if fp < best_f:
+            best_p, best_f = p, fp
+    if period:
+        # with x, y, z refined the neighbouring fringe branches compare fairly: walk while better
+        for step in (-period, period):
+            for _ in range(3):
+                p, fp = local(best_p + np.array([0, 0, 0, step]))
+                if fp >= best_f:
+                    break
+                best_p, best_f = p, fp
+    return best_p, best_f, width
+
+
+def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
+    """Recover (x, y, z, d) of one bubble or droplet from its image and a detection box.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Observed frame (intensity by default; see ``observable``).
+    system : OpticalSystem
+        The optical set-up the frame was recorded with.
+    box : Box
+        Detection: PI centre and diameter (pixels).
+    box_uncertainty_px : float
+        Half-width of the interval (pixels) the box's centre and diameter are trusted to; the
+        local searches are bounded by it (paper: 1 and 5 px).
+    **settings
+        Fields of :class:`FitSettings`.
+
+    Returns
+    -------
+    ParticleFit
+
+    Examples
+    --------
+    >>> import ipicl
+    >>> from ipicl import presets
+    >>> s = presets.bubble_tank()
+    >>> img = ipicl.render(s, ipicl.Particles(1e-4, -5e-5, 5e-3, 100e-6), shape=(160, 160))
+    >>> col, row = s.to_pixels(1e-4, -5e-5, 5e-3, (160, 160))
+    >>> box = ipicl.Box(float(col) + 0.6, float(row) - 0.4, s.d_pi(5e-3) / s.pixel_pitch + 0.5)
+    >>> fit = ipicl.fit_particle(img, s, box, ensemble=0)
+    >>> abs(fit.d - 100e-6) < 1e-6
+    True
+    """
+    t0 = time.perf_counter()
+    st = FitSettings(**settings)
+    img = _check_image(image)
+    u = float(box_uncertainty_px)
+    if not (np.isfinite(u) and 0 < u < 0.5 * box.d_px + 50):
+        raise ValueError(f"box_uncertainty_px must be > 0 and below d_px / 2 + 50, got {box_uncertainty_px!r}")
+    prob = _Problem(img, system, box, u, st)
+    initial = dict(x=prob.x0, y=prob.y0, z=prob.z0)
+    try:
+        d_glob = _global_diameter(prob, st)
+        initial["d"] = d_glob
+        p1, _ = _minimise(prob.p_pos, [prob.x0, prob.y0, prob.z0, d_glob], prob.lower, prob.upper,
+                          st.local_algorithm, st.stage1_evals, st.xtol)
+        x, y = p1[0], p1[1]
+
+        def stage2(v):
+            p = np.array([x, y, v[0], v[1]])
+            return prob.p_pos(p) + prob.p_dia(p)
+
+        zd_lo, zd_hi = prob.lower[2:], prob.upper[2:]
+        zd, f2 = _minimise(stage2, [p1[2], d_glob], zd_lo, zd_hi, st.local_algorithm, st.stage2_evals, st.xtol)
+        final = np.array([x, y, zd[0], zd[1]])
+        unc = dict(x=float("nan"), y=float("nan"), z=float("nan"), d=float("nan"))
+        rng = np.random.default_rng(st.seed)
+        if st.polish:
+            final, f3, width = _polish(prob, st, final)
+            runs = [final]
+            for _ in range(st.ensemble):
+                span = prob.upper - prob.lower
+                jitter = rng.uniform(-0.03, 0.03, 4) * span
+                jitter[3] = rng.uniform(-0.5, 0.5) * width
+                start = np.clip(final + jitter, prob.lower, prob.upper)
+                lo, hi = prob.lower.copy(), prob.upper.copy()
+                lo[3], hi[3] = max(lo[3], final[3] - width), min(hi[3], final[3] + width)
+                v, f = _minimise(prob.p_coherent, start, lo, hi, st.local_algorithm, st.polish_evals // 2, st.xtol)
+                runs.append(v)
+                if f < f3:
+                    f3, final = f, v
+            if st.ensemble > 0:
+                spread = np.array(runs).std(axis=0, ddof=1)
+                unc = dict(zip("xyzd", (float(v) for v in spread)))
+        elif st.ensemble > 0:
+            runs = [zd]
+            span = zd_hi - zd_lo
+            for _ in range(st.ensemble):
+                start = np.clip(zd + rng.uniform(-0.05, 0.05, 2) * span, zd_lo, zd_hi)
+                v, f = _minimise(stage2, start, zd_lo, zd_hi, st.local_algorithm, st.stage2_evals // 2, st.xtol)
+                runs.append(v)
+                if f < f2:
+                    f2, zd = f, v
+            final = np.array([x, y, zd[0], zd[1]])
+            spread = np.array(runs).std(axis=0, ddof=1)
+            unc.update(z=float(spread[0]), d=float(spread[1]))
+        p_pos = prob.p_pos(final)
+        p_dia = prob.p_dia(final)
+        p_coh = prob.p_coherent(final) - p_dia
+    except Exception as exc:  # a failed particle is reported, never silently dropped
+        return ParticleFit(prob.x0, prob.y0, prob.z0, float(np.mean(st.d_range)), "failed",
+                           dict(x=np.nan, y=np.nan, z=np.nan, d=np.nan), {}, prob.evals,
+                           time.perf_counter() - t0, initial, f"{type(exc).__name__}: {exc}")
+    status, message = "ok", ""
+    span = prob.upper - prob.lower
+    on_bound = (np.abs(final - prob.lower) < 1e-3 * span) | (np.abs(final - prob.upper) < 1e-3 * span)
+    if -p_coh < 0.05:
+        status, message = "poor_fit", f"SSIM of the fitted image {-p_coh:.2f} < 0.05"
+    elif on_bound.any():
+        names = [n for n, b in zip("xyzd", on_bound) if b]
+        status, message = "at_bound", f"{', '.join(names)} on the bound of the search interval"
+    return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
+                       dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia), prob.evals,
+                       time.perf_counter() - t0, initial, message)

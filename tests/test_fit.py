@@ -1,0 +1,74 @@
+import math
+
+import numpy as np
+import pytest
+
+import ipicl
+from ipicl import presets
+from ipicl.fit import fit_particle
+
+
+def observed(system, p, shape, noise_std, rng):
+    img = ipicl.render(system, p, shape, backend="numpy")
+    img = img / img.max()
+    return img + rng.normal(0.0, noise_std, shape)
+
+
+CASES = [
+    ("bubble", presets.bubble_tank, dict(), 4.5e-3, 140e-6),
+    ("droplet", presets.single_lens, dict(scattering_angle=math.radians(60)), 3.0e-3, 60e-6),
+]
+
+
+@pytest.mark.parametrize("name,preset,kw,z,d", CASES, ids=[c[0] for c in CASES])
+def test_single_noisy_particle_recovered_from_1px_box(name, preset, kw, z, d):
+    system = preset(**kw)
+    rng = np.random.default_rng(42)
+    shape = (170, 170)
+    col, row = 84.3, 86.7
+    x, y = system.from_pixels(col, row, z, shape)
+    img = observed(system, ipicl.Particles(x, y, z, d), shape, 0.05, rng)
+    du = rng.uniform(-1, 1, 3)
+    box = ipicl.Box(col + du[0], row + du[1], system.d_pi(z) / system.pixel_pitch + du[2])
+    fit = fit_particle(img, system, box, box_uncertainty_px=1.0)
+    px = system.object_pixel_size
+    assert fit.status in ("ok", "at_bound")
+    assert abs(fit.x - x) < 0.5 * px
+    assert abs(fit.y - y) < 0.5 * px
+    assert abs(fit.z - z) < system.dz_per_pixel(z)
+    assert abs(fit.d - d) < 1e-6
+    assert fit.evaluations > 0 and fit.seconds > 0
+    assert set(fit.uncertainty) == set("xyzd")
+    assert all(np.isfinite(v) for v in fit.mismatch.values())
+
+
+def test_fit_beats_the_box_and_reports_failures_explicitly():
+    system = presets.bubble_tank()
+    shape = (150, 150)
+    z, d = 6e-3, 90e-6
+    x, y = system.from_pixels(75.0, 75.0, z, shape)
+    img = observed(system, ipicl.Particles(x, y, z, d), shape, 0.0, np.random.default_rng(0))
+    box = ipicl.Box(75.8, 74.3, system.d_pi(z) / system.pixel_pitch + 0.9)
+    fit = fit_particle(img, system, box, ensemble=0)
+    z_box = system.z_from_d_pi(box.d_px * system.pixel_pitch)
+    assert abs(fit.z - z) < 0.2 * abs(z_box - z)
+    assert abs(fit.d - d) < 0.1e-6
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(box=ipicl.Box(500.0, 10.0, 40.0)), "outside"),
+    (dict(image=np.zeros((0, 0))), "non-empty"),
+    (dict(image=np.full((80, 80), np.nan)), "finite"),
+    (dict(image=np.ones((80, 80))), "constant"),
+    (dict(d_range=(300e-6, 20e-6)), "d_range"),
+    (dict(box_uncertainty_px=-1.0), "box_uncertainty_px"),
+    (dict(local_algorithm="lbfgs"), "local_algorithm"),
+    (dict(global_search="random"), "global_search"),
+])
+def test_bad_inputs(kwargs, match):
+    system = presets.bubble_tank()
+    args = dict(image=np.random.default_rng(1).random((80, 80)), box=ipicl.Box(40.0, 40.0, 40.0))
+    args.update(kwargs)
+    image, box = args.pop("image"), args.pop("box")
+    with pytest.raises(ValueError, match=match):
+        fit_particle(image, system, box, **args)

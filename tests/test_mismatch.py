@@ -1,0 +1,59 @@
+import numpy as np
+import pytest
+from skimage.metrics import structural_similarity
+
+from ipicl import mismatch
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ssim_matches_scikit_image(seed):
+    rng = np.random.default_rng(seed)
+    a = rng.random((41, 57))
+    b = 0.7 * a + 0.3 * rng.random((41, 57))
+    batch = np.stack([a, b, rng.random((41, 57))])
+    ours = mismatch.ssim(batch, a, 1.0)
+    ref = [structural_similarity(img, a, data_range=1.0) for img in batch]
+    assert np.allclose(ours, ref, rtol=0, atol=1e-6)
+
+
+def test_position_mismatch_invariant_to_gain_and_offset():
+    rng = np.random.default_rng(3)
+    obs = rng.random((30, 30))
+    assert mismatch.position_mismatch(5 * obs + 7, obs) == pytest.approx(-1.0, abs=1e-12)
+    other = rng.random((30, 30))
+    assert mismatch.position_mismatch(other, obs) > -0.2
+
+
+def test_diameter_mismatch_ignores_fringe_phase_but_sees_frequency():
+    cols = np.arange(64)
+    env = np.exp(-((cols - 32) / 20.0) ** 2)
+    img = lambda f, ph: np.tile(env * (1 + np.cos(2 * np.pi * f * cols + ph)), (48, 1))  # noqa: E731
+    obs = img(0.11, 0.0)
+    same = mismatch.diameter_mismatch(img(0.11, 2.0), obs)
+    other = mismatch.diameter_mismatch(img(0.16, 0.0), obs)
+    assert same < -0.95
+    assert other > same + 0.2
+    batch = mismatch.diameter_mismatch(np.stack([img(0.11, 2.0), img(0.16, 0.0)]), obs)
+    assert np.allclose(batch, [same, other])
+
+
+@pytest.mark.parametrize("obs", [np.zeros((20, 20)), np.ones((20, 20)), np.full((20, 20), 255.0)])
+def test_constant_and_saturated_images_give_finite_values(obs):
+    sim = np.random.default_rng(0).random((20, 20))
+    assert np.isfinite(mismatch.position_mismatch(sim, obs))
+    assert np.isfinite(mismatch.diameter_mismatch(sim, obs))
+    assert np.isfinite(mismatch.position_mismatch(np.zeros((20, 20)), sim))
+
+
+def test_bad_inputs():
+    good = np.ones((20, 20))
+    with pytest.raises(ValueError, match="obs must be finite"):
+        mismatch.position_mismatch(good, np.full((20, 20), np.nan))
+    with pytest.raises(ValueError, match="obs must be a 2-D"):
+        mismatch.diameter_mismatch(good, np.ones((3, 3)))
+    with pytest.raises(ValueError, match="sim must have shape"):
+        mismatch.position_mismatch(np.ones((10, 10)), good)
+    with pytest.raises(ValueError, match="pad"):
+        mismatch.spectrum(good, pad=0)
+    with pytest.raises(ValueError, match="data_range"):
+        mismatch.ssim(good, good, 0.0)
