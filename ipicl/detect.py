@@ -45,6 +45,7 @@ DEFAULT_THRESHOLD = 0.25
 DEFAULT_SIZE_SPREAD = 0.25
 DEFAULT_MIN_SEPARATION = 0.25
 DEFAULT_EDGE_TOLERANCE = 0.1
+DEFAULT_FALSE_RATE = 0.3
 # Relative step between tried radii in the first (size-finding) pass.
 _COARSE_STEP = 0.06
 # Number of strongest circles whose radii set the frame's dominant PI size.
@@ -239,11 +240,11 @@ def _dominant_radius(img, lo, hi, threshold, floor):
         return None
     w = best_score[peaks[:, 0], peaks[:, 1]]
     r = best_r[peaks[:, 0], peaks[:, 1]]
-    # A circle lying inside a larger one of comparable score is texture of that PI (fringes,
-    # glare points), not a PI of its own: it must not pull the size estimate down.
+    # A much smaller circle centred inside a larger one of comparable score is most likely
+    # texture of that PI (fringes, glare points): it must not pull the size estimate down.
     dist = np.hypot(*(peaks[:, None, :] - peaks[None, :, :]).transpose(2, 0, 1))
-    inside = (dist + r[:, None] <= r[None, :] * 1.05) & (w[None, :] >= 0.8 * w[:, None])
-    np.fill_diagonal(inside, False)
+    inside = ((dist < r[None, :]) & (r[:, None] < 0.8 * r[None, :])
+              & (w[None, :] >= 0.5 * w[:, None]))
     keep = ~inside.any(axis=1)
     if keep.sum() < 3:
         return None
@@ -285,7 +286,8 @@ def _parabola_offset(fm, f0, fp):
 
 def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
            threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
-           min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE):
+           min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE,
+           false_rate=DEFAULT_FALSE_RATE):
     """Find the particle images (PIs) in one camera frame.
 
     Parameters
@@ -316,6 +318,12 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         PIs whose disc extends beyond the frame by more than this fraction of their radius
         are dropped (they are incomplete). Default 0.1; use a large value to keep them all.
         In [0, 2].
+    false_rate : float or None, optional
+        Largest estimated share of false detections, in [0.01, 1]. The estimate is the
+        number of circles of equal score with *outward* edges (which noise and clutter make
+        as often as inward ones, and PIs never); the score threshold is raised, above
+        ``threshold``, until the estimate is at most this share. Default 0.3; ``None`` keeps
+        ``threshold`` alone.
 
     Returns
     -------
@@ -344,6 +352,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     edge_tolerance = _check_fraction("edge_tolerance", edge_tolerance, 0.0, 2.0)
     if size_spread is not None:
         size_spread = _check_fraction("size_spread", size_spread, 0.05, 10.0)
+    if false_rate is not None:
+        false_rate = _check_fraction("false_rate", false_rate, 0.01, 1.0)
 
     q = _quantisation_step(img)
     span = float(np.ptp(img))
@@ -357,7 +367,13 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
 
     r0 = None
     if size_spread is not None and hi > lo * (1 + size_spread) ** 2:
-        r0 = _dominant_radius(img, lo, hi, threshold, floor(_scales(lo)[1]))
+        # The size only needs the clearest PIs: find it on a frame binned to keep the
+        # smallest radius at >= 4 pixels, which is several times faster.
+        f = int(min(4, max(1, lo // 4)))
+        m_f, n_f = img.shape[0] // f * f, img.shape[1] // f * f
+        binned = img[:m_f, :n_f].reshape(m_f // f, f, n_f // f, f).mean(axis=(1, 3))
+        r0 = _dominant_radius(binned, lo / f, hi / f, threshold, floor(_scales(lo / f)[1]) / f)
+        r0 = None if r0 is None else r0 * f
     if r0 is not None:
         lo, hi = max(lo, r0 / (1 + size_spread)), min(hi, r0 * (1 + size_spread))
     # Radius steps of at most one pixel: finer than the ring width, so no circle falls between.
@@ -366,7 +382,19 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     idx = vol.argmax(axis=0)
     best = np.take_along_axis(vol, idx[None], axis=0)[0]
     r_ref = float(np.median(radii))
-    peaks = _peaks(best, max(1, int(round(min_separation * r_ref))), threshold)
+    min_dist = max(1, int(round(min_separation * r_ref)))
+    peaks = _peaks(best, min_dist, threshold)
+    if false_rate is not None and len(peaks):
+        # Mirror test: noise and clutter give circles with outward edges as often as inward
+        # ones, PIs only inward ones. The count of outward circles above a score estimates
+        # the false detections above it; raise the threshold until they are a small share.
+        mirror = _peaks(-vol.min(axis=0), min_dist, threshold)
+        neg = np.sort(-vol.min(axis=0)[mirror[:, 0], mirror[:, 1]])
+        pos = best[peaks[:, 0], peaks[:, 1]]
+        n_pos = np.arange(1, len(pos) + 1)
+        n_neg = len(neg) - np.searchsorted(neg, pos, side="left")
+        ok = n_neg <= false_rate * n_pos
+        peaks = peaks[:np.nonzero(ok)[0].max() + 1] if ok.any() else peaks[:0]
 
     m, n = img.shape
     boxes = []
@@ -384,6 +412,10 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         x, y = col + dx, row + dy
         outside = max(r - x, r - y, x + r - (n - 1), y + r - (m - 1))
         if outside > edge_tolerance * r:
+            continue
+        if any(math.hypot(x - b.x_px, y - b.y_px) + r <= 0.5 * b.d_px * 1.05 for b in boxes):
+            # A circle inside a stronger PI's disc is that PI's texture or an internally
+            # tangent circle sharing an arc of its rim, not a PI of its own.
             continue
         boxes.append(Box(x, y, 2.0 * r, score=float(np.clip(best[row, col], 0.0, 1.0))))
     return boxes

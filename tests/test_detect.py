@@ -1,0 +1,223 @@
+"""Tests of ipicl.detect: synthetic frames with known PIs, bad input, readers, real frames."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from ipicl import Box
+from ipicl.detect import boxes_from_csv, boxes_from_labelme, detect
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fj_ipi"
+
+# (x, y, radius, peak amplitude, fringe period, fringe angle): x = column, y = row, pixels.
+PIS = [(110.3, 100.7, 27.0, 120, 7.0, 0.1), (300.6, 90.2, 28.0, 90, 6.0, -0.2),
+       (500.1, 120.4, 26.5, 14, 8.0, 0.0),    # dim: peak 14 over noise sigma 3
+       (120.2, 330.5, 27.5, 100, 7.5, 0.3), (150.9, 355.1, 26.0, 60, 6.5, 0.1),  # overlap
+       (350.4, 330.8, 28.5, 80, 7.0, -0.1), (392.2, 300.3, 27.0, 110, 5.5, 0.2),  # overlap
+       (560.7, 380.6, 27.0, 50, 9.0, 0.0)]
+
+
+def synthetic_frame(seed, noise=3.0, pis=PIS, shape=(480, 640)):
+    """Fringed discs (intensities add where they overlap) on a gradient, with Gaussian noise."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.indices(shape, dtype=float)
+    img = 20.0 + 0.08 * xx + 0.05 * yy
+    for x, y, r, a, p, th in pis:
+        inside = np.clip(r - np.hypot(xx - x, yy - y) + 0.5, 0.0, 1.0)
+        phase = 2 * np.pi * ((xx - x) * np.cos(th) + (yy - y) * np.sin(th)) / p
+        img += a * inside * 0.5 * (1.0 + np.cos(phase + rng.uniform(0, 2 * np.pi)))
+    img += rng.normal(0.0, noise, shape)
+    return img, np.array([p[:3] for p in pis])
+
+
+def match(det, gt, tol):
+    """One-to-one matches (i_det, i_gt) of (K, 3) and (L, 3) arrays of x, y, r within tol."""
+    if len(det) == 0 or len(gt) == 0:
+        return np.zeros((0, 2), int)
+    dist = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
+    cost = np.where(dist <= tol, dist, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] <= tol
+    return np.stack([rows[ok], cols[ok]], axis=1)
+
+
+def as_array(boxes):
+    return np.array([[b.x_px, b.y_px, b.d_px / 2] for b in boxes]).reshape(-1, 3)
+
+
+@pytest.fixture(scope="module", params=[0, 1])
+def synthetic(request):
+    img, gt = synthetic_frame(request.param)
+    return img, gt, detect(img)
+
+
+def test_every_synthetic_pi_found_accurately(synthetic):
+    img, gt, boxes = synthetic
+    det = as_array(boxes)
+    pairs = match(det, gt, tol=10.0)
+    assert sorted(pairs[:, 1]) == list(range(len(gt))), "some PI was not found"
+    centre_err = np.hypot(*(det[pairs[:, 0], :2] - gt[pairs[:, 1], :2]).T)
+    d_err = np.abs(det[pairs[:, 0], 2] - gt[pairs[:, 1], 2]) / gt[pairs[:, 1], 2]
+    assert centre_err.max() < 2.0
+    assert d_err.max() < 0.05
+
+
+def test_no_box_splits_a_pi(synthetic):
+    # A split shows as a second box centred inside the PI, or a smaller box within its disc.
+    img, gt, boxes = synthetic
+    det = as_array(boxes)
+    dist = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
+    per_pi = (dist < 0.6 * gt[None, :, 2]).sum(axis=0)
+    assert per_pi.tolist() == [1] * len(gt)
+    contained = dist + det[:, None, 2] < gt[None, :, 2] * 0.9
+    assert not contained.any()
+
+
+def test_true_pis_outscore_extra_boxes(synthetic):
+    img, gt, boxes = synthetic
+    det = as_array(boxes)
+    scores = np.array([b.score for b in boxes])
+    pairs = match(det, gt, tol=10.0)
+    extra = np.setdiff1d(np.arange(len(det)), pairs[:, 0])
+    assert scores[pairs[:, 0]].min() > 0.5
+    if extra.size:
+        assert scores[extra].max() < scores[pairs[:, 0]].min()
+
+
+def test_fringes_do_not_split_a_large_bright_pi():
+    # One big PI with many strong fringes, no noise: exactly one box.
+    pis = [(200.0, 160.0, 60.0, 200, 6.0, 0.4)]
+    img, gt = synthetic_frame(3, noise=0.0, pis=pis, shape=(320, 400))
+    boxes = detect(img)
+    assert len(boxes) == 1
+    b = boxes[0]
+    assert abs(b.x_px - 200.0) < 2 and abs(b.y_px - 160.0) < 2
+    assert abs(b.d_px - 120.0) / 120.0 < 0.05
+
+
+def test_uint8_and_float_give_same_boxes():
+    img, gt = synthetic_frame(2)
+    u8 = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    a, b = as_array(detect(u8)), as_array(detect(u8.astype(np.float64)))
+    assert a.shape == b.shape and np.allclose(a, b)
+
+
+def test_flat_frame_gives_no_boxes():
+    assert detect(np.full((64, 80), 7, np.uint8)) == []
+
+
+def test_truncated_pi_dropped_unless_tolerated():
+    pis = [(20.0, 120.0, 30.0, 100, 7.0, 0.0), (200.0, 120.0, 30.0, 100, 7.0, 0.0)]
+    img, gt = synthetic_frame(4, noise=1.0, pis=pis, shape=(240, 320))
+    kept = as_array(detect(img))
+    assert len(match(kept, gt[1:], 5.0)) == 1 and len(match(kept, gt[:1], 5.0)) == 0
+    both = as_array(detect(img, edge_tolerance=1.0))
+    assert len(match(both, gt, 5.0)) == 2
+
+
+def test_radius_range_from_system():
+    class System:
+        pixel_pitch = 6.45e-6
+        z_range = (3.0e-3, 4.0e-3)
+
+        def d_pi(self, z):
+            return 2 * 27.0 * self.pixel_pitch * z / 3.5e-3   # 27 px radius at 3.5 mm
+
+    img, gt = synthetic_frame(0)
+    det = as_array(detect(img, System()))
+    pairs = match(det, gt, 10.0)
+    assert len(pairs) == len(gt)
+    with pytest.raises(ValueError, match="d_pi"):
+        detect(img, object(), z_range_m=(1e-3, 2e-3))
+
+
+@pytest.mark.parametrize("bad, kwargs, name", [
+    (np.zeros((10, 10, 3)), {}, "2-D"),
+    (np.zeros(100), {}, "2-D"),
+    (np.zeros((0, 10)), {}, "at least"),
+    (np.full((32, 32), np.nan), {}, "finite"),
+    (np.zeros((32, 32)), {"min_radius_px": 20, "max_radius_px": 10}, "max_radius_px"),
+    (np.zeros((32, 32)), {"min_radius_px": 1}, "min_radius_px"),
+    (np.zeros((32, 32)), {"threshold": 1.5}, "threshold"),
+    (np.zeros((32, 32)), {"size_spread": 0.0}, "size_spread"),
+    (np.zeros((32, 32)), {"false_rate": 0.0}, "false_rate"),
+    (np.zeros((32, 32)), {"edge_tolerance": -1}, "edge_tolerance"),
+    (np.array([["a"] * 10] * 10), {}, "dtype"),
+])
+def test_bad_input_raises(bad, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        detect(bad, **kwargs)
+
+
+def test_csv_round_trip(tmp_path):
+    boxes = [Box(10.5, 20.25, 61.0), Box(300.0, 7.0, 40.5)]
+    p = tmp_path / "d.csv"
+    p.write_text("x_px,y_px,d_px\n" + "".join(f"{b.x_px},{b.y_px},{b.d_px}\n" for b in boxes))
+    assert boxes_from_csv(p) == boxes
+    q = tmp_path / "r.csv"
+    q.write_text("x_px, y_px, radius_px, note\n10.5,20.25,30.5,a\n")
+    assert boxes_from_csv(q) == [Box(10.5, 20.25, 61.0)]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "empty"),
+    ("x_px,y_px\n1,2\n", "d_px"),
+    ("x_px,y_px,d_px\n1,2,abc\n", "line 2"),
+    ("x_px,y_px,radius_px\n1,2,-3\n", "line 2"),
+])
+def test_csv_malformed(tmp_path, text, message):
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        boxes_from_csv(p)
+
+
+def test_labelme_round_trip(tmp_path):
+    boxes = [Box(100.0, 50.0, 60.0), Box(12.5, 300.25, 10.0)]
+    shapes = [{"label": "pi", "shape_type": "circle",
+               "points": [[b.x_px, b.y_px], [b.x_px, b.y_px + b.d_px / 2]]} for b in boxes]
+    shapes.insert(1, {"label": "x", "shape_type": "rectangle", "points": [[0, 0], [5, 5]]})
+    p = tmp_path / "f.json"
+    p.write_text(json.dumps({"version": "5.0.1", "shapes": shapes}))
+    got = boxes_from_labelme(p)
+    assert len(got) == 2
+    for g, b in zip(got, boxes):
+        assert g.x_px == b.x_px and g.y_px == b.y_px and g.d_px == pytest.approx(b.d_px)
+
+
+@pytest.mark.parametrize("doc, message", [
+    ("{not json", "JSON"),
+    (json.dumps({"imagePath": "x.png"}), "shapes"),
+    (json.dumps({"shapes": [{"shape_type": "circle", "points": [[1, 2]]}]}), "two points"),
+    (json.dumps({"shapes": [{"shape_type": "circle", "points": [[1, 2], [1, 2]]}]}), "radius"),
+])
+def test_labelme_malformed(tmp_path, doc, message):
+    p = tmp_path / "bad.json"
+    p.write_text(doc)
+    with pytest.raises(ValueError, match=message):
+        boxes_from_labelme(p)
+
+
+# Overall F1 measured on the six fj_ipi frames with the default settings is 0.816
+# (bench/results/detection.md); the test allows a small margin below it.
+REAL_F1_MIN = 0.80
+
+
+def test_real_frames_f1():
+    if not DATA.is_dir() or not sorted(DATA.glob("*.png")):
+        pytest.skip(f"fj_ipi frames not found under {DATA} (shared data not checked out)")
+    import imageio.v3 as iio
+
+    tp = n_det = n_gt = 0
+    for png in sorted(DATA.glob("*.png")):
+        gt = as_array(boxes_from_csv(png.with_suffix(".csv")))
+        det = as_array(detect(iio.imread(png)))
+        tp += len(match(det, gt, 15.0))
+        n_det += len(det)
+        n_gt += len(gt)
+    precision, recall = tp / n_det, tp / n_gt
+    f1 = 2 * precision * recall / (precision + recall)
+    assert f1 >= REAL_F1_MIN, f"F1 {f1:.3f} (P {precision:.3f}, R {recall:.3f})"
