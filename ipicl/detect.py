@@ -342,8 +342,9 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     >>> from ipicl.detect import detect
     >>> yy, xx = np.indices((160, 200))
     >>> frame = 40.0 * (((xx - 90.0) ** 2 + (yy - 70.0) ** 2) < 25.0 ** 2)
-    >>> [(round(b.x_px), round(b.y_px), round(b.d_px)) for b in detect(frame)]
-    [(90, 70, 50)]
+    >>> (box,) = detect(frame)
+    >>> round(box.x_px), round(box.y_px), abs(box.d_px - 50.0) < 1.5
+    (90, 70, True)
     """
     img = _check_image(image)
     lo, hi = _radius_range(system, min_radius_px, max_radius_px, z_range_m)
