@@ -53,7 +53,7 @@ def frame_stats(det, gt):
                 radius=radius, pairs=pairs)
 
 
-def overlay(image, gt, det, pairs, path, max_side=900):
+def overlay(image, gt, det, pairs, path, max_side=800):
     """Ground truth (red, missed: bright red) vs detections (green, false: yellow), downscaled."""
     import imageio.v3 as iio
     from skimage.draw import circle_perimeter
