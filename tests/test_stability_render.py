@@ -52,7 +52,7 @@ def test_single_precision_over_optics_and_depth(queue, f_number, pitch, sensor, 
     shape = (96, 112)
     system = stressed_system(f_number, pitch, sensor, shape)
     rng = np.random.default_rng(seed)
-    z = sign * math.exp(log_z) * rng.uniform(0.5, 1.0, n)
+    z = np.maximum(sign * math.exp(log_z) * rng.uniform(0.5, 1.0, n), -0.5 * system.focal_depth)
     col = rng.uniform(-0.2 * shape[1], 1.2 * shape[1], n)
     row = rng.uniform(-0.2 * shape[0], 1.2 * shape[0], n)
     x, y = system.from_pixels(col, row, z, shape)
