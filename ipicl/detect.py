@@ -148,7 +148,8 @@ def _edge_field(img, fill_px, sigma, floor):
     ahead = ndi.map_coordinates(mag, [rows + uy, cols + ux], order=1, mode="nearest")
     behind = ndi.map_coordinates(mag, [rows - uy, cols - ux], order=1, mode="nearest")
     ridge = (mag >= ahead) & (mag > behind)
-    block = int(max(16, round(8 * sigma * 4)))
+    # Tiles about one PI radius wide (sigma is r/15): the clutter a PI edge competes with.
+    block = int(max(16, round(16 * sigma)))
     clutter = np.maximum(_block_median(mag, block), floor)
     weight = np.clip((mag / clutter - _EDGE_ONSET) / _EDGE_SPAN, 0.0, 1.0) * ridge
     return (weight * ux).astype(np.float32), (weight * uy).astype(np.float32)

@@ -201,9 +201,9 @@ def test_labelme_malformed(tmp_path, doc, message):
         boxes_from_labelme(p)
 
 
-# Overall F1 measured on the six fj_ipi frames with the default settings is 0.816
+# Overall F1 measured on the six fj_ipi frames with the default settings is 0.831
 # (bench/results/detection.md); the test allows a small margin below it.
-REAL_F1_MIN = 0.80
+REAL_F1_MIN = 0.815
 
 
 def test_real_frames_f1():
