@@ -14,7 +14,7 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fj_ipi"
 
 # (x, y, radius, peak amplitude, fringe period, fringe angle): x = column, y = row, pixels.
 PIS = [(110.3, 100.7, 27.0, 120, 7.0, 0.1), (300.6, 90.2, 28.0, 90, 6.0, -0.2),
-       (500.1, 120.4, 26.5, 14, 8.0, 0.0),    # dim: peak 14 over noise sigma 3
+       (500.1, 120.4, 26.5, 8, 8.0, 0.0),     # dim: mean 4 over noise sigma 3
        (120.2, 330.5, 27.5, 100, 7.5, 0.3), (150.9, 355.1, 26.0, 60, 6.5, 0.1),  # overlap
        (350.4, 330.8, 28.5, 80, 7.0, -0.1), (392.2, 300.3, 27.0, 110, 5.5, 0.2),  # overlap
        (560.7, 380.6, 27.0, 50, 9.0, 0.0)]
