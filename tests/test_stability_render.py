@@ -196,3 +196,23 @@ def test_emitters_far_beyond_the_frame(queue):
     assert img[:, :20].max() == 0 and ref[:, :20].max() == 0  # footprint of the one at col 70: 1.25 R + margin
     assert img.max() > 0
     assert rel_l2(img, ref) <= SINGLE_RTOL_MEASURED
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "ipicl/render.py + kernels/render.cl: the footprint ellipse is tested in the accumulation precision "
+    "(em_mask cast to float32), so a pixel within float32 rounding of the footprint edge is kept by the "
+    "double path and dropped by the single one. For a near-focus emitter the field there is still 1.7 % "
+    "of the peak (margin 8 lambda B2 / D_a), so this one tracer gives relative L2 1.1e-2 in 'field' / "
+    "'modulus' (found by bench/stability.py --long, scene 5800: max 1.1e-3). Fix: decide the mask in "
+    "float64 on the host (per-row integer column bounds) or taper the footprint edge."))
+def test_footprint_edge_decided_in_float32(queue):
+    _need_fp64(queue)
+    base = presets.single_lens()
+    system = dataclasses.replace(base, aperture_diameter=0.011727698978337508, pixel_pitch=1.9992776664116047e-05,
+                                 sensor_distance=0.17913158134559035, sensor_shape=(175, 155))
+    scene = ipicl.Tracers(0.0014620386507185627, 0.00016854927998438498, 0.0013117516826353969,
+                          88.54497935184499 + 11.355608882074815j)
+    err, single, double = single_vs_double(system, scene, (175, 155), queue, mode="field")
+    # pixel (88, 131) lies at 0.9999987 of the footprint radius
+    assert abs(single[88, 131] - double[88, 131]) <= 1e-4 * np.abs(double).max()
+    assert err <= RENDER_RTOL["single"]
