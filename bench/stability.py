@@ -241,7 +241,7 @@ def main(argv=None):
         "(two emitters 1 and -(1 - eps)) the relative error grows as ~6e-7 / eps while the absolute error "
         "stays below 1e-7 of the incoherent sum.",
         "",
-        "The scenes above 1e-4 are all `modulus` (or `field`) renders with an emitter whose PI is a few pixels wide: a pixel within float32 rounding of an emitter's footprint edge is kept by the double path and dropped by the single one (the footprint test runs in the accumulation precision), and next to focus the field there is still ~1.7 % of the peak. `intensity` hides it (squared, 3.8e-6 for the same scene). Reproducer: tests/test_stability_render.py::test_footprint_edge_decided_in_float32 (strict xfail).",
+        "The scenes above 1e-4 are all `modulus` (or `field`) renders with an emitter whose PI is a few pixels wide: a pixel within float32 rounding of an emitter's footprint edge is kept by the double path and dropped by the single one (the footprint test runs in the accumulation precision), and the field there is still ~1.7 % of the peak. `intensity` hides it (squared, 3.8e-6 for the same scene). Reproducer: tests/test_stability_render.py::test_footprint_edge_decided_in_float32 (strict xfail).",
         "",
     ]
     out = Path(args.out)
