@@ -50,7 +50,7 @@ DEFAULT_FALSE_RATE = 0.3
 _COARSE_STEP = 0.06
 # Number of strongest circles whose radii set the frame's dominant PI size.
 _SIZE_SAMPLE = 25
-# Fraction of the circle's width the edge ring is spread over (pixels, Gaussian sigma).
+# Gaussian sigma (pixels) over which the scoring circle is spread across its radius.
 _RING_WIDTH_PX = 1.0
 # Edge strength (in units of the local clutter level) where an edge pixel starts to count, and
 # the span over which its weight rises to 1.
@@ -216,7 +216,7 @@ def _score_volume(img, radii, floor):
 
 
 def _dominant_radius(img, lo, hi, threshold, floor):
-    """Score-weighted mode of the radius of confident circles over [lo, hi] (pixels)."""
+    """Dominant PI radius (pixels) of the frame, searched over [lo, hi]; None if unclear."""
     n = max(2, int(math.ceil(math.log(hi / lo) / _COARSE_STEP)) + 1)
     radii = np.geomspace(lo, hi, n)
     best_score = np.full(img.shape, -np.inf, np.float32)
@@ -266,7 +266,8 @@ def _peaks(score, min_distance, threshold):
     rows, cols = np.nonzero(local_max & (score >= threshold))
     order = np.argsort(-score[rows, cols], kind="stable")
     rows, cols = rows[order], cols[order]
-    # Plateaus give several equal maxima in one window: keep the first (strongest) of each.
+    # Greedy suppression, strongest first: enforces the separation between peaks in the same
+    # window and keeps one of a plateau of equal maxima.
     kept = []
     taken = np.zeros(score.shape, bool)
     for r, c in zip(rows, cols):
