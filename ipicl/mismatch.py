@@ -64,8 +64,16 @@ def ssim(sim, obs, data_range):
     """
     obs = _check_obs(obs)
     sim, single = _as_batch(sim, obs.shape)
-    if not data_range > 0:
-        raise ValueError(f"data_range must be > 0, got {data_range!r}")
+    if not np.all(np.isfinite(sim)):
+        raise ValueError("sim must be finite (no NaN or inf pixels)")
+    try:
+        if isinstance(data_range, (str, bytes)):
+            raise TypeError
+        data_range = float(data_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"data_range must be a finite number > 0, got {data_range!r}") from None
+    if not (np.isfinite(data_range) and data_range > 0):
+        raise ValueError(f"data_range must be a finite number > 0, got {data_range!r}")
     np_ = _WIN ** 2
     cov_norm = np_ / (np_ - 1.0)
     size = (1, _WIN, _WIN)
@@ -80,7 +88,10 @@ def ssim(sim, obs, data_range):
     vxy = cov_norm * (uxy - ux * uy)
     c1 = (_K1 * data_range) ** 2
     c2 = (_K2 * data_range) ** 2
-    s = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
+    num = (2 * ux * uy + c1) * (2 * vxy + c2)
+    den = (ux * ux + uy * uy + c1) * (vx + vy + c2)
+    # den underflows to 0 only where both windows are (numerically) the same constant: SSIM 1
+    s = np.divide(num, den, out=np.ones_like(num), where=den > 0)
     pad = (_WIN - 1) // 2
     out = s[:, pad:-pad, pad:-pad].mean(axis=(1, 2))
     return float(out[0]) if single else out

@@ -472,6 +472,8 @@ class OpticalSystem:
         """
         z = np.asarray(z, dtype=np.float64)
         h = 1e-7
+        if np.any(np.abs(z) <= 10 * h):
+            raise ValueError("z must be at least 1 um away from focus: d_PI has a kink at z = 0")
         slope = (self.d_pi(z + h) - self.d_pi(z - h)) / (2 * h)
         out = self.pixel_pitch / np.abs(slope)
         return float(out) if np.ndim(out) == 0 else out
@@ -500,8 +502,10 @@ class OpticalSystem:
     def _frame_shape(self, shape):
         if shape is None:
             return self.sensor_shape
+        if np.ndim(shape) != 1:
+            raise ValueError(f"shape must be two positive integers (rows, cols), got {shape!r}")
         shape = tuple(shape)
-        if len(shape) != 2 or any(int(v) != v or v <= 0 for v in shape):
+        if len(shape) != 2 or any(not np.isreal(v) or int(v) != v or v <= 0 for v in shape):
             raise ValueError(f"shape must be two positive integers (rows, cols), got {shape!r}")
         return tuple(int(v) for v in shape)
 

@@ -22,8 +22,9 @@ Either way fringes above the sensor's Nyquist frequency alias as they would on a
 
 Footprint: an emitter only touches the pixels inside the ellipse of radius
 ``footprint * a |Btot| / B1`` (its geometric PI, plus a relative margin) plus ``margin``
-diffraction lengths ``lambda B2 / D_a``; the Gaussian expansion is below ~1e-2 of the plateau there.
-Both backends apply the same footprint.
+diffraction lengths ``lambda B2 / D_a``; its field is weighted by ``clip((1 - rho^2) / 0.2, 0, 1)``
+(``rho`` the normalised ellipse radius), which is 1 out to 0.89 of the ellipse and falls to 0 at
+its edge, so no pixel's value jumps with rounding. Both backends apply the same footprint.
 """
 
 import numpy as np
@@ -36,10 +37,25 @@ __all__ = ["render", "MODES", "footprints"]
 MODES = ("intensity", "modulus", "field", "incoherent_intensity", "incoherent_modulus")
 _MODE_CODE = {m: i for i, m in enumerate(MODES)}
 _TILE = 16
+# the footprint weight falls linearly in rho^2 over this width to 0 at the ellipse's edge
+_TAPER = 0.2
 # measured on a 2-core AVX-512 CPU with PoCL (bench/render.py): 16-wide float, 8-wide double,
 # four tiles per work-group to amortise PoCL's per-group scheduling
 _WG_TILES = 4
 _RB_CPU = 4
+
+
+def _number(name, value, lo, hi, integer=False):
+    if isinstance(value, (str, bytes)):
+        raise ValueError(f"{name} must be a number in [{lo}, {hi}], got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in [{lo}, {hi}], got {value!r}") from None
+    if not (lo <= v <= hi) or (integer and v != int(v)):
+        kind = "an integer" if integer else "a number"
+        raise ValueError(f"{name} must be {kind} in [{lo}, {hi}], got {value!r}")
+    return int(v) if integer else v
 
 
 def _check_args(mode, precision, oversample, footprint, margin, terms):
@@ -47,15 +63,13 @@ def _check_args(mode, precision, oversample, footprint, margin, terms):
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if precision not in ("single", "double"):
         raise ValueError(f"precision must be 'single' or 'double', got {precision!r}")
-    if int(oversample) != oversample or not 1 <= oversample <= 16:
-        raise ValueError(f"oversample must be an integer in [1, 16], got {oversample!r}")
+    oversample = _number("oversample", oversample, 1, 16, integer=True)
     if mode == "field" and oversample != 1:
         raise ValueError("oversample must be 1 for mode='field' (a sensor integrates intensity, not field)")
-    if not 1.0 <= footprint <= 4.0:
-        raise ValueError(f"footprint must be in [1, 4] (relative PI radius), got {footprint!r}")
-    if not 0.0 <= margin <= 100.0:
-        raise ValueError(f"margin must be in [0, 100] diffraction lengths, got {margin!r}")
+    footprint = _number("footprint", footprint, 1.0, 4.0)
+    margin = _number("margin", margin, 0.0, 100.0)
     gaussian_expansion(terms)
+    return oversample, footprint, margin
 
 
 def _region(system, shape, window):
@@ -63,11 +77,16 @@ def _region(system, shape, window):
     if window is None:
         return shape, (0, 0, shape[0], shape[1])
     try:
-        r0, c0, nr, nc = (int(v) for v in window)
+        values = [float(v) for v in window]
     except (TypeError, ValueError):
         raise ValueError(f"window must be (row0, col0, rows, cols) integers, got {window!r}") from None
+    if len(values) != 4 or any(v != int(v) for v in values):
+        raise ValueError(f"window must be (row0, col0, rows, cols) integers, got {window!r}")
+    r0, c0, nr, nc = (int(v) for v in values)
     if nr <= 0 or nc <= 0:
         raise ValueError(f"window rows and cols must be > 0, got {window!r}")
+    if r0 < 0 or c0 < 0 or r0 + nr > shape[0] or c0 + nc > shape[1]:
+        raise ValueError(f"window {window!r} must lie inside the frame of shape {shape}")
     return shape, (r0, c0, nr, nc)
 
 
@@ -157,11 +176,10 @@ def _table(c, q, u0, du, j0, n):
     return c[:, None] * np.exp(-q[:, None] * (u * u)[None, :])
 
 
-def _ellipse_mask(cols, rows, cc, rc, rad_c, rad_r):
-    dy = (rows[:, None] - rc) / rad_r
-    hw2 = rad_c * rad_c * (1.0 - dy * dy)
-    dc = cols[None, :] - cc
-    return dc * dc < hw2
+def _footprint_weight(cols, rows, cc, rc, rad_c, rad_r):
+    """1 inside the footprint ellipse, falling linearly in rho^2 to 0 at its edge."""
+    rho2 = ((cols[None, :] - cc) / rad_c) ** 2 + ((rows[:, None] - rc) / rad_r) ** 2
+    return np.clip((1.0 - rho2) / _TAPER, 0.0, 1.0)
 
 
 def _render_numpy(geo, mode):
@@ -178,9 +196,8 @@ def _render_numpy(geo, mode):
         X = _table(geo.x_c[e], geo.x_q[e], geo.x_u0[e], geo.du, c_lo, c_hi - c_lo)
         Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
         f = Y.T @ X
-        mask = _ellipse_mask(np.arange(c_lo, c_hi, dtype=np.float64), np.arange(r_lo, r_hi, dtype=np.float64),
-                             geo.cc[e], geo.rc[e], geo.rad_c[e], geo.rad_r[e])
-        f = np.where(mask, f, 0)
+        f = f * _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), np.arange(r_lo, r_hi, dtype=np.float64),
+                                  geo.cc[e], geo.rc[e], geo.rad_c[e], geo.rad_r[e])
         view = acc[r_lo:r_hi, c_lo:c_hi]
         if coherent:
             view += f
@@ -247,15 +264,18 @@ def _render_opencl(geo, mode, precision, queue, terms, fast_math):
     ylen = np.repeat(nrows, L)
     xoff = np.concatenate(([0], np.cumsum(xlen)[:-1]))
     yoff = np.concatenate(([0], np.cumsum(ylen)[:-1]))
-    xr, xi = _tables(queue, real, real_name, geo.x_c, geo.x_q, geo.x_u0, geo.du, lo_c, xlen, xoff)
+    # a power-of-two scale keeps the tables near 1 whatever the amplitudes; undone in float64 below
+    peak = float(np.max(np.abs(geo.x_c)))
+    scale = 2.0 ** np.round(np.log2(peak)) if peak > 0 else 1.0
+    xr, xi = _tables(queue, real, real_name, geo.x_c / scale, geo.x_q, geo.x_u0, geo.du, lo_c, xlen, xoff)
     yr, yi = _tables(queue, real, real_name, geo.y_c, geo.y_q, geo.y_u0, geo.du, lo_r, ylen, yoff)
 
     em_win = np.stack([lo_c, lo_r, ncols, nrows], axis=1).astype(np.int32)
     em_off = np.stack([xoff[::L], yoff[::L]], axis=1).astype(np.int32)
-    em_mask = np.stack([geo.cc, geo.rc, geo.rad_c, geo.rad_r], axis=1).astype(real)
+    em_mask = np.stack([geo.cc, geo.rc, geo.rad_c ** -2, geo.rad_r ** -2], axis=1).astype(real)
     rb = _RB_CPU if is_cpu else 1
     defines = dict(REAL=real_name, NTERMS=terms, VW=vw, RB=rb, TILE_ROWS=_TILE, TILE_COLS=_TILE,
-                   MODE=_MODE_CODE[mode])
+                   MODE=_MODE_CODE[mode], INV_TAPER=repr(1.0 / _TAPER))
     accumulate = _cl.kernel(queue, "render", "accumulate", defines, fast_math)
 
     def buf(a):
@@ -267,7 +287,22 @@ def _render_opencl(geo, mode, precision, queue, terms, fast_math):
                    np.int32(n_tiles_x), buf(tile_start), buf(tl), buf(em_win), buf(em_off),
                    buf(em_mask), xr, xi, yr, yi, out_buf, np.int32(pad_c))
     cl.enqueue_copy(queue, out, out_buf)
-    return _finish(out[:nrf, :ncf], mode)
+    power = 2 if mode in ("intensity", "incoherent_intensity") else 1
+    return _finish(_unscale(out[:nrf, :ncf], scale ** power, real), mode)
+
+
+def _unscale(out, factor, real):
+    """Multiply back the table scale in float64; fail clearly where the result leaves ``real``'s range."""
+    if factor == 1.0:
+        return out
+    big = out.astype(np.float64) * factor
+    info = np.finfo(real)
+    top = float(np.max(np.abs(big))) if big.size else 0.0
+    if top > float(info.max) or (0 < top < float(info.tiny) * 2 ** 24):
+        raise ValueError(
+            f"amplitude: the image values (max {top:.3g}) leave the range of {info.dtype} "
+            f"({info.tiny:.3g} .. {info.max:.3g}); use precision='double' or rescale the amplitudes")
+    return big.astype(real)
 
 
 def _tables(queue, real, real_name, c, q, u0, du, j0, length, offset):
@@ -380,7 +415,7 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
     >>> img.shape
     (128, 128)
     """
-    _check_args(mode, precision, oversample, footprint, margin, terms)
+    oversample, footprint, margin = _check_args(mode, precision, oversample, footprint, margin, terms)
     if backend not in (None, "opencl", "numpy"):
         raise ValueError(f"backend must be None, 'opencl' or 'numpy', got {backend!r}")
     if not hasattr(scene, "emitters"):

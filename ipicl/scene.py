@@ -65,7 +65,10 @@ class Emitters:
         object.__setattr__(self, "y", _column("y", self.y, n))
         object.__setattr__(self, "z", _column("z", self.z, n))
         object.__setattr__(self, "amplitude", _column("amplitude", self.amplitude, n, np.complex128))
-        object.__setattr__(self, "group", _column("group", self.group, n, np.int64))
+        group = np.atleast_1d(np.asarray(self.group))
+        if group.size and (group.dtype.kind not in "iu" and not np.all(np.mod(group, 1) == 0)):
+            raise ValueError("group must hold integers (particle indices)")
+        object.__setattr__(self, "group", _column("group", group, n, np.int64))
 
     def __len__(self):
         return self.x.size
@@ -178,6 +181,9 @@ class Particles:
         """
         from .scattering import emitter_table
 
+        if len(self) == 0:
+            empty = np.zeros(0)
+            return Emitters(empty, empty, empty, empty.astype(np.complex128), empty.astype(np.int64))
         theta = system.scattering_angle_at(self.x, self.z)
         w, amp, valid = emitter_table(system, self.d, theta, orders=orders, threshold=threshold)
         k_n = 2 * np.pi / system.wavelength * system.n_medium

@@ -16,6 +16,7 @@
  *   RB         rows per work-item (register blocking; divides TILE_ROWS)
  *   TILE_ROWS  tile height in pixels
  *   TILE_COLS  tile width in pixels (a multiple of VW)
+ *   INV_TAPER  1 / width (in rho^2) of the linear fall of the footprint weight to 0 at its edge
  *   MODE       0 intensity |sum f|^2, 1 modulus |sum f|, 2 field sum f (REAL2 out),
  *              3 incoherent intensity sum |f|^2, 4 incoherent modulus sum |f|
  *
@@ -26,7 +27,7 @@
  *   tile_list   int[]        emitter indices, per tile
  *   em_win      int4[E]      (col0, row0, ncols, nrows) of the emitter's table window
  *   em_off      int2[E]      offsets of the emitter's X and Y tables (X: NTERMS * ncols, Y: NTERMS * nrows)
- *   em_mask     REAL4[E]     footprint ellipse: (centre col, centre row, radius cols, radius rows)
+ *   em_mask     REAL4[E]     footprint ellipse: (centre col, centre row, 1 / radius_col^2, 1 / radius_row^2)
  *   xr, xi      REAL[]       X tables, real and imaginary parts, layout [l][col - col0]
  *   yr, yi      REAL[]       Y tables, layout [l][row - row0]
  *   out         REAL[] or REAL2[] (MODE 2)   padded_rows x padded_cols, row-major
@@ -96,18 +97,19 @@ __kernel void accumulate(const int n_tiles_x,
         const int2 off = em_off[e];
         const real4 ell = em_mask[e];
 
-        /* footprint ellipse: squared half-width on each row (negative outside) */
-        REAL hw2[RB];
-        REAL any = (REAL)(-1);
+        /* footprint ellipse, with a weight falling linearly in rho^2 to 0 at its edge so that a
+           pixel's weight does not jump with the rounding of rho (float and double agree) */
+        REAL dy2[RB];
+        REAL nearest = (REAL)2;
         for (int k = 0; k < RB; ++k) {
-            const REAL dy = ((REAL)(row0 + k) - ell.y) / ell.w;
-            hw2[k] = ell.z * ell.z * ((REAL)1 - dy * dy);
-            any = fmax(any, hw2[k]);
+            const REAL dy = (REAL)(row0 + k) - ell.y;
+            dy2[k] = dy * dy * ell.w;
+            nearest = fmin(nearest, dy2[k]);
         }
-        if (any < (REAL)0)
+        if (nearest >= (REAL)1)
             continue;
         const realv dc = colv - (realv)(ell.x);
-        const realv dc2 = dc * dc;
+        const realv dc2 = dc * dc * (realv)(ell.z);
 
         /* RB rows share each load of the column factors: register blocking as in a GEMM */
         const int jx = col - win.x;
@@ -129,14 +131,17 @@ __kernel void accumulate(const int n_tiles_x,
             }
         }
         for (int k = 0; k < RB; ++k) {
-            const realv keep = select((realv)(0), (realv)(1), isless(dc2, (realv)(hw2[k])));
+            const realv keep = clamp(((realv)(1) - dc2 - (realv)(dy2[k])) * (realv)(INV_TAPER),
+                                     (realv)(0), (realv)(1));
+            const realv wr = keep * fr[k];
+            const realv wi = keep * fi[k];
 #if MODE == 3
-            acc_r[k] += keep * (fr[k] * fr[k] + fi[k] * fi[k]);
+            acc_r[k] += wr * wr + wi * wi;
 #elif MODE == 4
-            acc_r[k] += keep * sqrt(fr[k] * fr[k] + fi[k] * fi[k]);
+            acc_r[k] += sqrt(wr * wr + wi * wi);
 #else
-            acc_r[k] += keep * fr[k];
-            acc_i[k] += keep * fi[k];
+            acc_r[k] += wr;
+            acc_i[k] += wi;
 #endif
         }
     }

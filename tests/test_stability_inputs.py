@@ -82,9 +82,6 @@ def test_all_nan_simulation_never_nan():
             assert np.isfinite(value)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/mismatch.py ssim(): sim is not checked, an all-NaN (or inf) sim returns NaN; "
-    "fix: validate sim like obs (ValueError naming 'sim')."))
 def test_ssim_nan_simulation():
     value = None
     try:
@@ -95,9 +92,6 @@ def test_ssim_nan_simulation():
     assert np.isfinite(value)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/mismatch.py ssim(): data_range=inf passes 'data_range > 0' and returns NaN (inf/inf); a str "
-    "data_range raises TypeError; fix: float() + math.isfinite() check, ValueError naming 'data_range'."))
 @pytest.mark.parametrize("data_range", [np.inf, "1.0", np.array([1.0, 2.0])])
 def test_ssim_bad_data_range(data_range):
     with pytest.raises(ValueError, match="data_range"):
@@ -153,38 +147,23 @@ def test_bad_render_arguments_name_the_parameter(name, value):
         ipicl.render(SYSTEM, TRACER, (16, 16), backend="numpy", **{name: value})
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/render.py _check_args: oversample=nan raises ValueError 'cannot convert float NaN to integer' "
-    "(does not name the parameter); footprint/margin given as str raise TypeError. Fix: convert with "
-    "float()/int() inside try and re-raise ValueError naming the parameter."))
 @pytest.mark.parametrize("name,value", [("oversample", np.nan), ("footprint", "2"), ("margin", "1")])
 def test_render_argument_type_errors(name, value):
     with pytest.raises(ValueError, match=name):
         ipicl.render(SYSTEM, TRACER, (16, 16), backend="numpy", **{name: value})
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/optics.py OpticalSystem._frame_shape: shape=16 (an int) raises TypeError "
-    "'int object is not iterable'; fix: check np.ndim(shape) == 1 first, ValueError naming 'shape'."))
 def test_render_scalar_shape():
     with pytest.raises(ValueError, match="shape"):
         ipicl.render(SYSTEM, TRACER, 16, backend="numpy")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/render.py _region: window=(0.5, 0, 4, 4) is silently truncated to row 0, and a window "
-    "entirely outside the frame renders zeros without complaint; fix: require integral values and "
-    "0 <= row0, row0 + rows <= frame rows (same for cols), ValueError naming 'window'."))
 @pytest.mark.parametrize("window", [(0.5, 0, 4, 4), (100, 100, 4, 4), (-20, 0, 4, 4)])
 def test_render_window_outside_or_fractional(window):
     with pytest.raises(ValueError, match="window"):
         ipicl.render(SYSTEM, TRACER, (16, 16), backend="numpy", window=window)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/scattering/glare.py emitter_table: zero particles (Particles([], [], [], [])) reach "
-    "table.ensure(x.min()) and raise 'zero-size array to reduction operation minimum'; Tracers([], [], []) "
-    "render an empty frame. Fix: return empty (0, 0) arrays from emitter_table when d.size == 0."))
 def test_render_zero_particles():
     img = ipicl.render(SYSTEM, ipicl.Particles([], [], [], []), (16, 16), backend="numpy")
     assert img.shape == (16, 16) and not img.any()
@@ -195,19 +174,12 @@ def test_render_zero_tracers():
     assert img.shape == (16, 16) and not img.any()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/scattering/mie.py mie_coefficients: n_terms=2.5 is silently truncated to 2 (int()), giving "
-    "a wrong series without warning; fix: require an integer >= 1, ValueError naming 'n_terms'."))
 def test_mie_fractional_n_terms():
     from ipicl.scattering import mie_S1S2
     with pytest.raises(ValueError, match="n_terms"):
         mie_S1S2(1.5, 10.0, 0.1, n_terms=2.5)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/optics.py dz_per_pixel: documented 'not at focus' but z = 0 returns ~186 m per pixel "
-    "(central difference across the |B_tot| kink) instead of raising; fix: ValueError naming 'z' "
-    "where |z| < h."))
 def test_dz_per_pixel_at_focus():
     with pytest.raises(ValueError, match="z"):
         SYSTEM.dz_per_pixel(0.0)

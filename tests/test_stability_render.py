@@ -164,12 +164,6 @@ def test_single_precision_relative_error_under_destructive_interference(queue):
     assert err <= RENDER_RTOL["single"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/render.py: float32 accumulation overflows silently to inf for |amplitude| >~ 4e15 at z = 4 mm "
-    "(intensity 2.2e7 |S|^2 per pixel > 3.4e38; ~6e14 in focus) and loses precision to underflow below "
-    "~1e-24 (relative L2 4e-5 at 1e-24, 4e-3 at 1e-25, 0.3 at 1e-26; 0 at 1e-30); the double path is fine. "
-    "Fix: scale amplitudes by a power of two (max |S|) before the float32 tables, rescale the result in "
-    "float64, or raise ValueError naming 'amplitude'."))
 @pytest.mark.parametrize("amplitude", [1e-30, 1e-25, 1e16, 1e20])
 def test_single_precision_amplitude_range(queue, amplitude):
     system = presets.bubble_tank()
@@ -198,13 +192,6 @@ def test_emitters_far_beyond_the_frame(queue):
     assert rel_l2(img, ref) <= SINGLE_RTOL_MEASURED
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ipicl/render.py + kernels/render.cl: the footprint ellipse is tested in the accumulation precision "
-    "(em_mask cast to float32), so a pixel within float32 rounding of the footprint edge is kept by the "
-    "double path and dropped by the single one. For a near-focus emitter the field there is still 1.7 % "
-    "of the peak (margin 8 lambda B2 / D_a), so this one tracer gives relative L2 1.1e-2 in 'field' / "
-    "'modulus' (found by bench/stability.py --long, scene 5800: max 1.1e-3). Fix: decide the mask in "
-    "float64 on the host (per-row integer column bounds) or taper the footprint edge."))
 def test_footprint_edge_decided_in_float32(queue):
     _need_fp64(queue)
     base = presets.single_lens()

@@ -185,6 +185,8 @@ def glare_points(system, d, theta=None, orders=(0, 1, 2)):
         raise ValueError("theta must be a single angle in radians in [0, pi]")
     orders = _validate.orders(orders)
     x = math.pi * float(d[0]) * n_medium / wavelength
+    if x > _X_MAX:
+        raise ValueError(f"d gives a size parameter pi d n / lambda = {x:.4g}; the model is validated up to {_X_MAX:g}")
     rays = trace_rays(m, theta, orders)
     go = go_amplitudes(m, x, rays, pol)[:, 0]
     corr = order_corrections(m, x, theta, orders, pol)[:, 0]
@@ -255,6 +257,9 @@ class _CorrectionTable:
         return (lower * (1.0 - fu) + upper * fu).T
 
 
+# largest size parameter the Mie/Debye oracles validate (tests/test_scattering_*)
+_X_MAX = 20000.0
+
 _TABLES = {}
 
 
@@ -324,6 +329,11 @@ def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
     if not math.isfinite(threshold) or threshold < 0.0:
         raise ValueError(f"threshold must be finite and >= 0, got {threshold!r}")
     x = (math.pi * n_medium / wavelength) * d
+    if x.size == 0:
+        return np.zeros((0, 0)), np.zeros((0, 0), np.complex128), np.zeros((0, 0), bool)
+    if x.max() > _X_MAX:
+        raise ValueError(f"d gives a size parameter pi d n / lambda up to {x.max():.4g}; "
+                         f"the model is validated up to {_X_MAX:g} (d <= {_X_MAX * wavelength / (math.pi * n_medium):.4g} m)")
     key = (m, pol, orders)
     table = _TABLES.get(key)
     if table is None:

@@ -206,9 +206,9 @@ def mie_coefficients(m, x, n_terms=None):
     """
     m = _validate.relative_index(m)
     x = _validate.size_parameter(x)
+    if n_terms is not None and (not np.isreal(n_terms) or float(n_terms) != int(n_terms) or n_terms < 1):
+        raise ValueError(f"n_terms must be an integer >= 1, got {n_terms!r}")
     n_max = wiscombe_terms(x) if n_terms is None else int(n_terms)
-    if n_max < 1:
-        raise ValueError(f"n_terms must be >= 1, got {n_terms!r}")
     d_y = log_derivative_psi(m * x, n_max)[1:]
     psi = _riccati_psi(x, n_max)
     xi = psi - 1j * _riccati_chi(x, n_max)
