@@ -5,10 +5,12 @@ from .box import Box
 from . import baseline
 from .optics import Layer, OpticalSystem
 from .fit import fit_particle
+from .frame import fit_frame
+from . import synth
 from .render import render
 from .scene import Emitters, Particles, Tracers
 
 __version__ = "0.1.0"
 
 __all__ = ["Box", "Emitters", "Layer", "OpticalSystem", "Particles", "Tracers", "baseline",
-           "fit_particle", "optics", "presets", "render", "__version__"]
+           "fit_frame", "fit_particle", "optics", "synth", "presets", "render", "__version__"]

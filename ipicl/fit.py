@@ -174,11 +174,23 @@ def _check_image(image):
     return img
 
 
+def snippet_window(shape, box, u):
+    """Window (row0, col0, rows, cols) of the frame that holds a PI of this box, clipped to the frame."""
+    rows, cols = shape
+    half = int(np.ceil(0.5 * (box.d_px + u) * 1.15 + u + 3))
+    r0 = max(0, int(np.floor(box.y_px)) - half)
+    c0 = max(0, int(np.floor(box.x_px)) - half)
+    r1 = min(rows, int(np.floor(box.y_px)) + half + 1)
+    c1 = min(cols, int(np.floor(box.x_px)) + half + 1)
+    return (r0, c0, max(r1 - r0, 0), max(c1 - c0, 0))
+
+
 class _Problem:
     """Snippet, bounds and objective functions of one particle."""
 
-    def __init__(self, image, system, box, u, st):
+    def __init__(self, image, system, box, u, st, background=None, window=None):
         self.system = system
+        self.background = background
         self.st = st
         self.shape = image.shape
         rows, cols = image.shape
@@ -194,14 +206,13 @@ class _Problem:
         self.x0, self.y0 = float(x0), float(y0)
         self.lower = np.array([min(xa, xb), min(ya, yb), zb[0], st.d_range[0]], dtype=np.float64)
         self.upper = np.array([max(xa, xb), max(ya, yb), zb[1], st.d_range[1]], dtype=np.float64)
-        half = int(np.ceil(0.5 * d_hi_px * 1.15 + u + 3))
-        r0 = max(0, int(np.floor(box.y_px)) - half)
-        c0 = max(0, int(np.floor(box.x_px)) - half)
-        r1 = min(rows, int(np.floor(box.y_px)) + half + 1)
-        c1 = min(cols, int(np.floor(box.x_px)) + half + 1)
-        if r1 - r0 < 7 or c1 - c0 < 7:
+        if window is None:
+            window = snippet_window(image.shape, box, u)
+        r0, c0, nr, nc = window
+        r1, c1 = r0 + nr, c0 + nc
+        if nr < 7 or nc < 7:
             raise ValueError("the box leaves fewer than 7 x 7 pixels of the image to fit")
-        self.window = (r0, c0, r1 - r0, c1 - c0)
+        self.window = (r0, c0, nr, nc)
         self.obs = image[r0:r1, c0:c1]
         if self.obs.max() == self.obs.min():
             raise ValueError("the image is constant inside the box: nothing to fit")
@@ -209,11 +220,20 @@ class _Problem:
         self.evals = 0
 
     def _render(self, p, mode):
+        """Snippet of the frame model with this particle at p and the background (other particles)."""
         x, y, z, d = p
         self.evals += 1
-        img = render(self.system, Particles(x, y, z, d), self.shape, mode=mode, window=self.window,
-                     precision=self.st.precision, backend=self.st.backend, queue=self.st.queue,
-                     terms=self.st.terms)
+        kw = dict(window=self.window, precision=self.st.precision, backend=self.st.backend,
+                  queue=self.st.queue, terms=self.st.terms)
+        part = Particles(x, y, z, d)
+        bg = self.background
+        if mode == "intensity" and bg is not None:
+            f = render(self.system, part, self.shape, mode="field", **kw) + bg.field
+            img = f.real ** 2 + f.imag ** 2
+        else:
+            img = render(self.system, part, self.shape, mode=mode, **kw)
+            if bg is not None:
+                img = img + bg.incoherent
         if self.st.observable == "modulus" and mode == "intensity":
             return np.sqrt(img)
         return img
@@ -274,9 +294,9 @@ def _minimise(fun, x0, lower, upper, algorithm, maxeval, xtol, global_search=Fal
     return best["x"], best["f"]
 
 
-def _global_diameter(prob, st):
+def _global_diameter(prob, st, base=None):
     lo, hi = st.d_range
-    base = np.array([prob.x0, prob.y0, prob.z0])
+    base = np.array([prob.x0, prob.y0, prob.z0]) if base is None else np.asarray(base, float)
 
     def f(d):
         return prob.p_dia(np.r_[base, d])
@@ -392,12 +412,35 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     if not (np.isfinite(u) and 0 < u < 0.5 * box.d_px + 50):
         raise ValueError(f"box_uncertainty_px must be > 0 and below d_px / 2 + 50, got {box_uncertainty_px!r}")
     prob = _Problem(img, system, box, u, st)
-    initial = dict(x=prob.x0, y=prob.y0, z=prob.z0)
+    return _solve(prob, st, t0)
+
+
+def _solve(prob, st, t0, start=None, refine_only=False):
+    """Run the stages on a prepared problem.
+
+    ``start`` (x, y, z, d) replaces the box guess (the global d search then runs at that
+    position); ``refine_only`` runs only the last stage from ``start``.
+    """
+    if start is None:
+        initial = dict(x=prob.x0, y=prob.y0, z=prob.z0)
+    else:
+        initial = dict(zip("xyzd", (float(v) for v in start)))
     try:
-        d_glob = _global_diameter(prob, st)
+        if refine_only and start is not None and st.polish:
+            return _finish(prob, st, t0, initial, *_refine(prob, st, np.clip(np.asarray(start, float),
+                                                                               prob.lower, prob.upper)))
+        if start is None:
+            d_glob = _global_diameter(prob, st)
+            p0 = [prob.x0, prob.y0, prob.z0, d_glob]
+        else:
+            p0 = np.clip(np.asarray(start, float), prob.lower, prob.upper)
+            # the background may have changed since start was found: search d again there
+            d_new = _global_diameter(prob, st, base=p0[:3])
+            if prob.p_dia(np.r_[p0[:3], d_new]) < prob.p_dia(p0):
+                p0[3] = d_new
+            d_glob = p0[3]
         initial["d"] = d_glob
-        p1, _ = _minimise(prob.p_pos, [prob.x0, prob.y0, prob.z0, d_glob], prob.lower, prob.upper,
-                          st.local_algorithm, st.stage1_evals, st.xtol)
+        p1, _ = _minimise(prob.p_pos, p0, prob.lower, prob.upper, st.local_algorithm, st.stage1_evals, st.xtol)
         x, y = p1[0], p1[1]
 
         def stage2(v):
@@ -408,25 +451,10 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
         zd, f2 = _minimise(stage2, [p1[2], d_glob], zd_lo, zd_hi, st.local_algorithm, st.stage2_evals, st.xtol)
         final = np.array([x, y, zd[0], zd[1]])
         unc = dict(x=float("nan"), y=float("nan"), z=float("nan"), d=float("nan"))
-        rng = np.random.default_rng(st.seed)
         if st.polish:
-            final, f3, width = _polish(prob, st, final)
-            runs = [final]
-            for _ in range(st.ensemble):
-                span = prob.upper - prob.lower
-                jitter = rng.uniform(-0.03, 0.03, 4) * span
-                jitter[3] = rng.uniform(-0.5, 0.5) * width
-                start = np.clip(final + jitter, prob.lower, prob.upper)
-                lo, hi = prob.lower.copy(), prob.upper.copy()
-                lo[3], hi[3] = max(lo[3], final[3] - width), min(hi[3], final[3] + width)
-                v, f = _minimise(prob.p_coherent, start, lo, hi, st.local_algorithm, st.polish_evals // 2, st.xtol)
-                runs.append(v)
-                if f < f3:
-                    f3, final = f, v
-            if st.ensemble > 0:
-                spread = np.array(runs).std(axis=0, ddof=1)
-                unc = dict(zip("xyzd", (float(v) for v in spread)))
+            final, unc = _refine(prob, st, final)
         elif st.ensemble > 0:
+            rng = np.random.default_rng(st.seed)
             runs = [zd]
             span = zd_hi - zd_lo
             for _ in range(st.ensemble):
@@ -438,13 +466,47 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
             final = np.array([x, y, zd[0], zd[1]])
             spread = np.array(runs).std(axis=0, ddof=1)
             unc.update(z=float(spread[0]), d=float(spread[1]))
+    except Exception as exc:  # a failed particle is reported, never silently dropped
+        return _failed(prob, st, t0, initial, exc)
+    return _finish(prob, st, t0, initial, final, unc)
+
+
+def _failed(prob, st, t0, initial, exc):
+    return ParticleFit(initial["x"], initial["y"], initial["z"], initial.get("d", float(np.mean(st.d_range))),
+                       "failed", dict(x=np.nan, y=np.nan, z=np.nan, d=np.nan), {}, prob.evals,
+                       time.perf_counter() - t0, initial, f"{type(exc).__name__}: {exc}")
+
+
+def _refine(prob, st, final):
+    """Stage 3 and its ensemble of perturbed restarts: (parameters, uncertainty)."""
+    unc = dict(x=float("nan"), y=float("nan"), z=float("nan"), d=float("nan"))
+    rng = np.random.default_rng(st.seed)
+    final, f3, width = _polish(prob, st, final)
+    runs = [final]
+    for _ in range(st.ensemble):
+        span = prob.upper - prob.lower
+        jitter = rng.uniform(-0.03, 0.03, 4) * span
+        jitter[3] = rng.uniform(-0.5, 0.5) * width
+        start = np.clip(final + jitter, prob.lower, prob.upper)
+        lo, hi = prob.lower.copy(), prob.upper.copy()
+        lo[3], hi[3] = max(lo[3], final[3] - width), min(hi[3], final[3] + width)
+        v, f = _minimise(prob.p_coherent, start, lo, hi, st.local_algorithm, st.polish_evals // 2, st.xtol)
+        runs.append(v)
+        if f < f3:
+            f3, final = f, v
+    if st.ensemble > 0:
+        spread = np.array(runs).std(axis=0, ddof=1)
+        unc = dict(zip("xyzd", (float(v) for v in spread)))
+    return final, unc
+
+
+def _finish(prob, st, t0, initial, final, unc):
+    try:
         p_pos = prob.p_pos(final)
         p_dia = prob.p_dia(final)
         p_coh = prob.p_coherent(final) - p_dia
-    except Exception as exc:  # a failed particle is reported, never silently dropped
-        return ParticleFit(prob.x0, prob.y0, prob.z0, float(np.mean(st.d_range)), "failed",
-                           dict(x=np.nan, y=np.nan, z=np.nan, d=np.nan), {}, prob.evals,
-                           time.perf_counter() - t0, initial, f"{type(exc).__name__}: {exc}")
+    except Exception as exc:
+        return _failed(prob, st, t0, initial, exc)
     status, message = "ok", ""
     span = prob.upper - prob.lower
     on_bound = (np.abs(final - prob.lower) < 1e-3 * span) | (np.abs(final - prob.upper) < 1e-3 * span)

@@ -1,0 +1,226 @@
+"""Dense frames: many overlapping particles solved together (paper section 5, restructured).
+
+The paper optimises all 4N parameters of a frame at once. Here:
+
+* **Overlap clusters.** Particles whose PI footprints (box disc grown by a margin) do not touch
+  are independent: the frame splits into connected components, each solved on its own.
+* **Cached fields.** Inside a cluster one particle moves at a time; the complex field and the
+  no-interference image of all the others are rendered once on that particle's window and kept,
+  so one evaluation re-renders a single particle (``_Background``).
+* **Schedule.** Particles are fitted brightest first (a dim PI next to a bright one is fitted
+  with the bright one already in the model); a second sweep refits each particle with all the
+  others in place from its previous estimate (its diameter searched again: the background changed);
+  further sweeps run only the final stage, a Gauss-Seidel polish of the cluster.
+"""
+
+from dataclasses import dataclass
+import time
+
+import numpy as np
+
+from .fit import FitSettings, ParticleFit, _Problem, _check_image, _solve, snippet_window
+from .render import footprints, render
+from .scene import Particles
+
+__all__ = ["fit_frame", "FrameFit", "overlap_clusters"]
+
+
+def overlap_clusters(boxes, margin_px=4.0):
+    """Connected components of the boxes' discs, each grown by ``margin_px``.
+
+    Parameters
+    ----------
+    boxes : sequence of Box
+    margin_px : float
+        Growth of each disc's radius (pixels): box uncertainty plus diffraction rings.
+
+    Returns
+    -------
+    list of list of int
+        Indices into ``boxes``, each cluster sorted ascending, clusters by their first index.
+
+    Examples
+    --------
+    >>> from ipicl import Box
+    >>> overlap_clusters([Box(10, 10, 10), Box(18, 10, 10), Box(100, 100, 10)])
+    [[0, 1], [2]]
+    """
+    n = len(boxes)
+    parent = list(range(n))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    xs = np.array([b.x_px for b in boxes])
+    ys = np.array([b.y_px for b in boxes])
+    rs = np.array([0.5 * b.d_px + margin_px for b in boxes])
+    for i in range(n):
+        touch = np.nonzero(np.hypot(xs[i + 1:] - xs[i], ys[i + 1:] - ys[i]) < rs[i + 1:] + rs[i])[0] + i + 1
+        for j in touch:
+            parent[find(int(j))] = find(i)
+    groups = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return sorted(groups.values(), key=lambda g: g[0])
+
+
+@dataclass
+class _Background:
+    """Field and no-interference image of the fixed particles on one window."""
+
+    field: np.ndarray
+    incoherent: np.ndarray
+
+
+def _background(system, shape, window, others, st):
+    """Cached images of ``others`` on ``window``; None when no footprint reaches the window."""
+    col, row, rc, rr = footprints(system, others.emitters(system), shape)
+    r0, c0, nr, nc = window
+    reach = (col + rc >= c0) & (col - rc <= c0 + nc - 1) & (row + rr >= r0) & (row - rr <= r0 + nr - 1)
+    if not reach.any():
+        return None
+    kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
+    mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
+    return _Background(render(system, others, shape, mode="field", **kw),
+                       render(system, others, shape, mode=mode, **kw))
+
+
+@dataclass
+class FrameFit:
+    """Result of :func:`fit_frame`.
+
+    Attributes
+    ----------
+    particles : Particles
+        Fitted x, y, z, d (m), in the order of the boxes.
+    status : list of str
+        Per particle, as :class:`ipicl.fit.ParticleFit.status`.
+    uncertainty : dict of str to ndarray of shape (N,)
+        Per-parameter spread (m).
+    fits : list of ParticleFit
+        The final fit of each particle.
+    clusters : list of list of int
+        The overlap clusters solved independently.
+    seconds : float
+        Wall time of the frame.
+    timings : dict
+        Seconds per sweep and per cluster.
+    """
+
+    particles: Particles
+    status: list
+    uncertainty: dict
+    fits: list
+    clusters: list
+    seconds: float
+    timings: dict
+
+
+def _brightness(image, box):
+    rows, cols = image.shape
+    r = max(1, int(0.35 * box.d_px))
+    r0, r1 = max(0, int(box.y_px) - r), min(rows, int(box.y_px) + r + 1)
+    c0, c1 = max(0, int(box.x_px) - r), min(cols, int(box.x_px) + r + 1)
+    patch = image[r0:r1, c0:c1]
+    return float(patch.mean()) if patch.size else 0.0
+
+
+def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=True, margin_px=None,
+              **settings):
+    """Fit every particle of a frame, overlapping particles together.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Observed frame.
+    system : OpticalSystem
+    boxes : sequence of Box
+        One detection per particle.
+    box_uncertainty_px : float
+        Trust interval of each box's centre and diameter (pixels).
+    sweeps : int
+        Passes over each cluster: the first fits brightest first with the particles fitted so far
+        as background; the second refits each particle with all the others in place (global
+        diameter search included); later ones run only the final stage (interference image).
+    split : bool
+        Solve overlap clusters independently (False: the whole frame is one cluster).
+    margin_px : float, optional
+        Growth of each box disc for the clustering; default ``box_uncertainty_px + 4``.
+    **settings
+        Fields of :class:`ipicl.fit.FitSettings`.
+
+    Returns
+    -------
+    FrameFit
+        Particles in the order of ``boxes``; a particle that could not be fitted keeps its box
+        estimate with status ``"failed"``.
+
+    Examples
+    --------
+    >>> import ipicl
+    >>> from ipicl import presets, synth
+    >>> s = presets.bubble_tank()
+    >>> img, truth = synth.dense_frame(s, n=2, shape=(160, 200), seed=4, noise_var=0.0)
+    >>> col, row = s.to_pixels(truth.x, truth.y, truth.z, img.shape)
+    >>> boxes = [ipicl.Box(c, r, s.d_pi(z) / s.pixel_pitch) for c, r, z in zip(col, row, truth.z)]
+    >>> res = ipicl.fit_frame(img, s, boxes, polish=False, ensemble=0)
+    >>> len(res.particles), len(res.status)
+    (2, 2)
+    """
+    t0 = time.perf_counter()
+    st = FitSettings(**settings)
+    img = _check_image(image)
+    boxes = list(boxes)
+    if not boxes:
+        raise ValueError("boxes must hold at least one Box")
+    if int(sweeps) != sweeps or sweeps < 1:
+        raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
+    u = float(box_uncertainty_px)
+    margin = u + 4.0 if margin_px is None else float(margin_px)
+    clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
+    fits = [None] * len(boxes)
+    est = [None] * len(boxes)
+    timings = {"clusters": []}
+    for cluster in clusters:
+        tc = time.perf_counter()
+        order = sorted(cluster, key=lambda i: -_brightness(img, boxes[i]))
+        for sweep in range(int(sweeps)):
+            for i in order:
+                others = [j for j in cluster if j != i and est[j] is not None]
+                window = snippet_window(img.shape, boxes[i], u)
+                ti = time.perf_counter()
+                try:
+                    bg = None
+                    if others:
+                        sel = np.array([est[j] for j in others])
+                        bg = _background(system, img.shape, window,
+                                         Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st)
+                    prob = _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+                except ValueError as exc:
+                    fits[i] = ParticleFit(np.nan, np.nan, np.nan, np.nan, "failed", dict.fromkeys("xyzd", np.nan),
+                                          {}, 0, time.perf_counter() - ti, {}, f"ValueError: {exc}")
+                    continue
+                start = None if sweep == 0 or est[i] is None else est[i]
+                fit = _solve(prob, st, ti, start=start, refine_only=sweep >= 2)
+                if fit.status != "failed" or fits[i] is None:
+                    fits[i] = fit
+                    est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
+        timings["clusters"].append(time.perf_counter() - tc)
+    xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
+    for i, f in enumerate(fits):
+        if not np.all(np.isfinite(xyzd[i])):
+            # keep the box estimate for a particle that could not even be set up: reported, not dropped
+            b = boxes[i]
+            try:
+                z = system.z_from_d_pi(b.d_px * system.pixel_pitch, side=st.side)
+                x, y = system.from_pixels(b.x_px, b.y_px, z, img.shape)
+                xyzd[i] = (float(x), float(y), z, float(np.mean(st.d_range)))
+            except ValueError:
+                xyzd[i] = (0.0, 0.0, 0.0, float(np.mean(st.d_range)))
+            f.status = "failed"
+    unc = {k: np.array([f.uncertainty.get(k, np.nan) for f in fits]) for k in "xyzd"}
+    parts = Particles(xyzd[:, 0], xyzd[:, 1], xyzd[:, 2], xyzd[:, 3])
+    return FrameFit(parts, [f.status for f in fits], unc, fits, clusters, time.perf_counter() - t0, timings)

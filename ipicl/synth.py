@@ -1,0 +1,185 @@
+"""Synthetic observations with ground truth: noise model and random particle scenes.
+
+Noise (paper sections 4.3 and 5.2, "mean 0.1, variance 0.1 of the normalised image"): the frame
+is normalised to a maximum of 1, Gaussian noise of the given mean and variance is added and the
+result is clipped to [0, 1], which is what MATLAB's ``imnoise(I, 'gaussian', 0.1, 0.1)`` does to
+a double image. This is our reading of the paper; it is heavy noise (standard deviation 0.32 of
+the brightest pixel), so ``noise_var`` is a parameter everywhere.
+"""
+
+import numpy as np
+
+from .scene import Particles
+
+__all__ = ["add_noise", "random_particles", "dense_frame", "cumulative_ioa", "source_density", "pi_masks",
+           "write_truth"]
+
+
+def add_noise(image, rng, mean=0.1, var=0.1, clip=True):
+    """Normalise to max 1, add Gaussian noise, clip to [0, 1].
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Non-negative noise-free image.
+    rng : numpy.random.Generator
+    mean, var : float
+        Mean and variance of the added noise, in units of the image maximum.
+    clip : bool
+        Clip to [0, 1] like a camera's (or imnoise's) range.
+
+    Returns
+    -------
+    ndarray of shape (M, N), float64
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> noisy = add_noise(np.ones((4, 4)), np.random.default_rng(0), var=0.0)
+    >>> float(noisy.max())
+    1.0
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or not np.all(np.isfinite(img)):
+        raise ValueError("image must be a finite 2-D array")
+    if var < 0:
+        raise ValueError(f"var must be >= 0, got {var!r}")
+    top = img.max()
+    out = img / top if top > 0 else img.copy()
+    out = out + rng.normal(mean, np.sqrt(var), out.shape) if var > 0 else out + mean
+    return np.clip(out, 0.0, 1.0) if clip else out
+
+
+def random_particles(rng, n, x_range=(-1e-3, 1e-3), y_range=(-1e-3, 1e-3), z_range=(1e-3, 8e-3),
+                     d_range=(20e-6, 300e-6)):
+    """Particles drawn uniformly in the given ranges (metres).
+
+    Returns
+    -------
+    Particles
+    """
+    u = lambda r: rng.uniform(r[0], r[1], n)  # noqa: E731
+    return Particles(u(x_range), u(y_range), u(z_range), u(d_range))
+
+
+def pi_masks(system, particles, shape):
+    """Boolean discs of diameter d_PI at each particle's PI centre, shape (N, M, N_cols)."""
+    col, row = system.to_pixels(particles.x, particles.y, particles.z, shape)
+    r = 0.5 * system.d_pi(particles.z) / system.pixel_pitch
+    rr, cc = np.mgrid[:shape[0], :shape[1]]
+    return np.array([(rr - y) ** 2 + (cc - x) ** 2 <= rad ** 2 for x, y, rad in zip(col, row, np.atleast_1d(r))])
+
+
+def cumulative_ioa(system, particles, shape):
+    """Cumulative intersection over area of each PI (paper eq. 34-35).
+
+    The fraction of a PI's geometric disc that other PIs cover.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    particles : Particles
+    shape : (int, int)
+        Frame shape (rows, cols).
+
+    Returns
+    -------
+    ndarray of shape (N,), in [0, 1]
+    """
+    masks = pi_masks(system, particles, shape)
+    cover = masks.sum(axis=0)
+    area = masks.sum(axis=(1, 2))
+    shared = (masks & (cover[None] > 1)).sum(axis=(1, 2))
+    return np.where(area > 0, shared / np.maximum(area, 1), 0.0)
+
+
+def source_density(system, particles, shape):
+    """Source density S = sum(pi/4 d_PI^2) / frame area (PI diameters in pixels)."""
+    d_px = np.atleast_1d(system.d_pi(particles.z)) / system.pixel_pitch
+    return float(np.sum(np.pi / 4 * d_px ** 2) / (shape[0] * shape[1]))
+
+
+def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=(1e-3, 8e-3),
+                d_range=(20e-6, 300e-6), noise_var=0.1, noise_mean=0.1, overlap=True, max_tries=100000):
+    """A random frame of many particles with its ground truth.
+
+    Particles are drawn uniformly in z and d and so that their whole PI lies in the frame, until
+    ``n`` particles or the source density ``density`` is reached; with ``overlap=False`` a draw
+    whose PI would overlap an earlier one is rejected.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    n : int, optional
+        Number of particles.
+    density : float, optional
+        Target source density S = sum(pi/4 d_PI^2) / A_image (used when ``n`` is None).
+    shape : (int, int)
+        Frame shape (rows, cols), a crop of the sensor centre.
+    seed : int
+        Seed; the same seed gives the same frame.
+    z_range, d_range : (float, float)
+        Depth and diameter ranges (m).
+    noise_var, noise_mean : float
+        Noise of :func:`add_noise` (variance 0 for a noise-free, still normalised, frame).
+    overlap : bool
+        Allow PIs to overlap.
+
+    Returns
+    -------
+    image : ndarray of shape (rows, cols)
+    truth : Particles
+        Ground truth; ``system.to_pixels(truth.x, truth.y, truth.z, shape)`` are the PI centres.
+
+    Examples
+    --------
+    >>> from ipicl import presets, synth
+    >>> img, truth = synth.dense_frame(presets.bubble_tank(), n=3, shape=(200, 200), seed=1)
+    >>> img.shape, len(truth)
+    ((200, 200), 3)
+    """
+    from .render import render
+
+    if (n is None) == (density is None):
+        raise ValueError("give exactly one of n (particle count) or density (source density)")
+    if n is not None and (int(n) != n or n < 1):
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if density is not None and not 0 < density < 5:
+        raise ValueError(f"density must be in (0, 5), got {density!r}")
+    rng = np.random.default_rng(seed)
+    rows, cols = system._frame_shape(shape)
+    xs, ys, zs, ds, discs = [], [], [], [], []
+    area = 0.0
+    for _ in range(max_tries):
+        if (n is not None and len(xs) >= n) or (density is not None and area / (rows * cols) >= density):
+            break
+        z = rng.uniform(*z_range)
+        d = rng.uniform(*d_range)
+        r = 0.5 * system.d_pi(z) / system.pixel_pitch
+        if 2 * r + 2 >= min(rows, cols):
+            continue
+        col = rng.uniform(r + 1, cols - 1 - r - 1)
+        row = rng.uniform(r + 1, rows - 1 - r - 1)
+        if not overlap and any((col - c) ** 2 + (row - q) ** 2 < (r + s) ** 2 for c, q, s in discs):
+            continue
+        x, y = system.from_pixels(col, row, z, (rows, cols))
+        xs.append(float(x))
+        ys.append(float(y))
+        zs.append(z)
+        ds.append(d)
+        discs.append((col, row, r))
+        area += np.pi * r * r
+    else:
+        raise ValueError("could not place the requested particles: lower n or density, or allow overlap")
+    truth = Particles(np.array(xs), np.array(ys), np.array(zs), np.array(ds))
+    clean = render(system, truth, (rows, cols), backend="numpy")
+    return add_noise(clean, rng, mean=noise_mean, var=noise_var), truth
+
+
+def write_truth(path, system, truth, shape):
+    """Ground truth next to a frame: x, y, z, d (m) and col, row, d_px (pixels) per particle."""
+    from .io import write_table
+
+    col, row = system.to_pixels(truth.x, truth.y, truth.z, shape)
+    write_table(path, {"x": truth.x, "y": truth.y, "z": truth.z, "d": truth.d, "col": col, "row": row,
+                       "d_px": np.atleast_1d(system.d_pi(truth.z)) / system.pixel_pitch})

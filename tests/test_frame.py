@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+
+import ipicl
+from ipicl import presets, synth
+from ipicl.fit import FitSettings, _Problem, snippet_window
+from ipicl.frame import _background, overlap_clusters
+
+
+def true_boxes(system, truth, shape, rng=None, err=0.0):
+    col, row = system.to_pixels(truth.x, truth.y, truth.z, shape)
+    d_px = np.atleast_1d(system.d_pi(truth.z)) / system.pixel_pitch
+    e = rng.uniform(-err, err, (len(truth), 3)) if rng is not None else np.zeros((len(truth), 3))
+    return [ipicl.Box(c + a, r + b, d + g) for c, r, d, (a, b, g) in zip(col, row, d_px, e)]
+
+
+def test_cached_background_equals_full_rerender():
+    system = presets.bubble_tank()
+    shape = (200, 240)
+    img, truth = synth.dense_frame(system, n=4, shape=shape, seed=5, noise_var=0.0)
+    boxes = true_boxes(system, truth, shape)
+    st = FitSettings()
+    i = 0
+    window = snippet_window(shape, boxes[i], 1.0)
+    bg = _background(system, shape, window, truth[[1, 2, 3]], st)
+    prob = _Problem(img, system, boxes[i], 1.0, st, background=bg, window=window)
+    p = np.array([truth.x[0], truth.y[0], truth.z[0], truth.d[0]])
+    cached = prob._render(p, "intensity")
+    full = ipicl.render(system, truth, shape, window=window, backend="numpy")
+    assert np.linalg.norm(cached - full) <= 1e-6 * np.linalg.norm(full)
+    cached_inc = prob._render(p, "incoherent_intensity")
+    full_inc = ipicl.render(system, truth, shape, window=window, backend="numpy", mode="incoherent_intensity")
+    assert np.linalg.norm(cached_inc - full_inc) <= 1e-6 * np.linalg.norm(full_inc)
+
+
+def test_overlap_clusters():
+    b = [ipicl.Box(10, 10, 10), ipicl.Box(22, 10, 10), ipicl.Box(34, 10, 10), ipicl.Box(200, 200, 10)]
+    assert overlap_clusters(b, margin_px=2) == [[0, 1, 2], [3]]
+    assert overlap_clusters(b, margin_px=0.5) == [[0], [1], [2], [3]]
+
+
+def test_cluster_splitting_is_exact():
+    system = presets.bubble_tank()
+    shape = (160, 420)
+    z = np.array([3e-3, 3.2e-3, 3.5e-3])
+    cols = np.array([60.0, 85.0, 350.0])
+    x, y = system.from_pixels(cols, np.array([80.0, 84.0, 78.0]), z, shape)
+    truth = ipicl.Particles(x, y, z, np.array([60e-6, 90e-6, 120e-6]))
+    img = ipicl.render(system, truth, shape, backend="numpy")
+    boxes = true_boxes(system, truth, shape, np.random.default_rng(2), err=0.8)
+    kw = dict(polish=False, ensemble=0, sweeps=1)
+    split = ipicl.fit_frame(img, system, boxes, split=True, **kw)
+    joint = ipicl.fit_frame(img, system, boxes, split=False, **kw)
+    assert split.clusters == [[0, 1], [2]]
+    assert joint.clusters == [[0, 1, 2]]
+    for name in "xyzd":
+        assert np.array_equal(getattr(split.particles, name), getattr(joint.particles, name))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 5 open: in this noise-free 5-particle frame (cumulative IoA up to 0.21) x, y and z meet the "
+    "single-particle tolerances but d of the two most overlapped particles is off by 1.8 and 2.1 um "
+    "(tolerance 1 um): the one-particle-at-a-time sweeps stop in a local minimum of the cluster"))
+def test_five_particle_overlapping_frame():
+    system = presets.bubble_tank()
+    shape = (220, 260)
+    img, truth = synth.dense_frame(system, n=5, shape=shape, seed=21, noise_var=0.0,
+                                   z_range=(3e-3, 6e-3), d_range=(40e-6, 200e-6))
+    ioa = synth.cumulative_ioa(system, truth, shape)
+    assert np.count_nonzero(ioa > 0.1) >= 2  # the frame really overlaps
+    boxes = true_boxes(system, truth, shape, np.random.default_rng(3), err=1.0)
+    res = ipicl.fit_frame(img, system, boxes)
+    px = system.object_pixel_size
+    P = res.particles
+    assert len(P) == 5 and len(res.status) == 5
+    assert np.all(np.abs(P.x - truth.x) < 0.5 * px)
+    assert np.all(np.abs(P.y - truth.y) < 0.5 * px)
+    assert np.all(np.abs(P.z - truth.z) < system.dz_per_pixel(truth.z))
+    assert np.all(np.abs(P.d - truth.d) < 1e-6)
+
+
+def test_failed_particle_is_reported_not_dropped():
+    system = presets.bubble_tank()
+    shape = (120, 120)
+    img = np.random.default_rng(0).random(shape)
+    boxes = [ipicl.Box(60.0, 60.0, 30.0), ipicl.Box(5000.0, 60.0, 30.0)]
+    res = ipicl.fit_frame(img, system, boxes, polish=False, ensemble=0, sweeps=1)
+    assert len(res.particles) == 2
+    assert res.status[1] == "failed"
+    assert np.all(np.isfinite(res.particles.x))
+
+
+def test_dense_frame_reproducible_and_density():
+    system = presets.bubble_tank()
+    a, ta = synth.dense_frame(system, density=0.25, shape=(256, 256), seed=9)
+    b, tb = synth.dense_frame(system, density=0.25, shape=(256, 256), seed=9)
+    assert np.array_equal(a, b) and np.array_equal(ta.d, tb.d)
+    assert synth.source_density(system, ta, (256, 256)) >= 0.25
+    _, tn = synth.dense_frame(system, n=6, shape=(400, 400), seed=1, overlap=False)
+    assert np.all(synth.cumulative_ioa(system, tn, (400, 400)) == 0)
+    with pytest.raises(ValueError, match="exactly one"):
+        synth.dense_frame(system, n=3, density=0.2)
