@@ -1,0 +1,147 @@
+"""Reading camera frames: 8/16-bit TIFF, PNG, BMP (and ``.npy`` arrays written by ``ipicl render``).
+
+Frames are returned as float64 grey images in the camera's own units (counts): no scaling, no
+gamma. The inverse problem fits a gain and an offset, so the units do not matter, but a display
+gamma would: write frames for fitting linearly (16-bit TIFF, or the ``.npy`` beside a rendered
+PNG), never a gamma-encoded PNG made for viewing.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["read_frame", "frame_paths", "FRAME_SUFFIXES"]
+
+#: File name endings taken as frames when a folder is given (case-insensitive).
+FRAME_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".npy")
+
+# ITU-R BT.709 luma weights, as skimage.color.rgb2gray: colour cameras' raw RGB is linear.
+_LUMA = np.array([0.2125, 0.7154, 0.0721])
+
+
+def _read_raw(path):
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        return np.load(path, allow_pickle=False)
+    if suffix in (".tif", ".tiff"):
+        import tifffile
+
+        return tifffile.imread(path)
+    if suffix in (".png", ".bmp"):
+        # Pillow directly: imageio would offer a broken file to each of its plugins in turn
+        from PIL import Image
+
+        with Image.open(path) as im:
+            im.load()
+            if im.mode == "LA":
+                im = im.getchannel("L")
+            elif im.mode not in ("L", "I", "I;16", "I;16B", "F", "RGB", "RGBA"):
+                im = im.convert("RGB")  # palette, 1-bit and the like
+            return np.asarray(im)
+    import imageio.v3 as iio
+
+    return iio.imread(path)
+
+
+def read_frame(path):
+    """Read one camera frame as a float64 grey image.
+
+    Parameters
+    ----------
+    path : str or Path
+        TIFF (8, 16 or 32 bit, one page), PNG, BMP, or a 2-D ``.npy`` array. RGB(A) images are
+        turned to grey by the BT.709 luminance of their RGB channels (alpha is ignored).
+
+    Returns
+    -------
+    ndarray of shape (M, N), float64
+        Pixel values in the file's own units (no scaling).
+
+    Raises
+    ------
+    ValueError
+        If the file is missing, empty, not an image, holds several pages or frames, is smaller
+        than 8 x 8 pixels, or holds non-finite values; the message names the file.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> import numpy as np, tifffile
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "frame.tif"
+    >>> tifffile.imwrite(p, np.full((16, 20), 4000, dtype=np.uint16))
+    >>> img = read_frame(p)
+    >>> img.shape, img.dtype, float(img[0, 0])
+    ((16, 20), dtype('float64'), 4000.0)
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"frame {path}: no such file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"frame {path}: the file is empty")
+    try:
+        raw = np.asarray(_read_raw(path))
+    except Exception as exc:  # every reader has its own exceptions: all mean "not an image we read"
+        raise ValueError(f"frame {path}: cannot be read as an image ({type(exc).__name__}: {exc})") from None
+    if raw.size == 0:
+        raise ValueError(f"frame {path}: cannot be read as an image (no pixel data)")
+    if raw.ndim == 3 and raw.shape[-1] in (3, 4):
+        if raw.dtype.kind not in "biuf":
+            raise ValueError(f"frame {path}: pixel type {raw.dtype} is not a number")
+        raw = raw[..., :3].astype(np.float64) @ _LUMA
+    elif raw.ndim == 3 and raw.shape[-1] == 1:
+        raw = raw[..., 0]
+    if raw.ndim != 2:
+        raise ValueError(f"frame {path}: expected one grey or RGB image, got an array of shape {raw.shape} "
+                         "(several pages or frames? write one frame per file)")
+    if raw.dtype.kind not in "biuf":
+        raise ValueError(f"frame {path}: pixel type {raw.dtype} is not a number")
+    if min(raw.shape) < 8:
+        raise ValueError(f"frame {path}: {raw.shape[0]} x {raw.shape[1]} pixels is too small (at least 8 x 8)")
+    img = raw.astype(np.float64)
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"frame {path}: holds NaN or infinite pixels")
+    return img
+
+
+def frame_paths(items):
+    """Expand files and folders into the list of frame files, in the order given.
+
+    Parameters
+    ----------
+    items : sequence of str or Path
+        Frame files (taken as they are, whatever their ending, even when missing: reading them
+        reports it) and folders (their files ending in one of :data:`FRAME_SUFFIXES`, sorted by
+        name; not recursive).
+
+    Returns
+    -------
+    list of Path
+
+    Raises
+    ------
+    ValueError
+        If ``items`` is empty or a folder holds no frame file.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> for name in ("b.png", "a.tif", "notes.txt"):
+    ...     _ = (d / name).write_bytes(b"x")
+    >>> [p.name for p in frame_paths([d])]
+    ['a.tif', 'b.png']
+    """
+    items = [items] if isinstance(items, (str, Path)) else list(items)
+    if not items:
+        raise ValueError("paths must name at least one frame file or folder")
+    out = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in FRAME_SUFFIXES)
+            if not found:
+                raise ValueError(f"paths: folder {p} holds no frame file ({', '.join(FRAME_SUFFIXES)})")
+            out.extend(found)
+        else:
+            out.append(p)
+    return out

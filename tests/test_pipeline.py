@@ -1,0 +1,285 @@
+"""Batches of frames: frame reading, pictures, fit_frames serial / local processes / Dask, resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ipicl import Box, presets, synth
+from ipicl.frames_io import frame_paths, read_frame
+from ipicl.pipeline import COLUMNS, fit_frames, run_frames
+from ipicl.plots import model_image, overlay, pi_circles, residual_panels
+
+SYSTEM = presets.bubble_tank()
+SHAPE = (112, 128)
+# The fastest fit that still exercises every stage the pipeline touches: ~1 s per particle.
+FAST = dict(polish=False, ensemble=0, sweeps=1)
+
+
+def make_frames(folder, n, fmt="tif", seed=0, particles=1):
+    """Write n small noisy one-bubble frames and their true boxes (folder/boxes/NAME.csv).
+
+    Returns the frame paths and the truth (Particles) of each frame.
+    """
+    import imageio.v3 as iio
+    import tifffile
+
+    from ipicl.io import write_table
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "boxes").mkdir(exist_ok=True)
+    paths, truths = [], []
+    for k in range(n):
+        img, truth = synth.dense_frame(SYSTEM, n=particles, shape=SHAPE, seed=seed + k, z_range=(2e-3, 2.8e-3),
+                                       d_range=(60e-6, 250e-6), noise_var=0.003, noise_mean=0.05, overlap=False)
+        counts = np.round(60000 * img).astype(np.uint16)
+        path = folder / f"f{k:02d}.{fmt}"
+        if fmt == "tif":
+            tifffile.imwrite(path, counts)
+        elif fmt == "png":
+            iio.imwrite(path, counts)
+        else:
+            np.save(path, img)
+        col, row = SYSTEM.to_pixels(truth.x, truth.y, truth.z, SHAPE)
+        write_table(folder / "boxes" / f"f{k:02d}.csv",
+                    {"x_px": col + 0.4, "y_px": row - 0.3, "d_px": SYSTEM.d_pi(truth.z) / SYSTEM.pixel_pitch + 0.5})
+        paths.append(path)
+        truths.append(truth)
+    return paths, truths
+
+
+def _same_tables(a, b):
+    for name, kind, _ in COLUMNS:
+        if name == "seconds":
+            continue
+        if kind is float:
+            np.testing.assert_allclose(np.asarray(a[name], float), np.asarray(b[name], float), rtol=1e-9,
+                                       atol=1e-15, equal_nan=True, err_msg=name)
+        else:
+            assert list(a[name]) == list(b[name]), name
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    return make_frames(tmp_path_factory.mktemp("frames"), 4)
+
+
+# ---------------------------------------------------------------------------------------------
+# frame reading
+
+def test_read_frame_formats(tmp_path):
+    import imageio.v3 as iio
+    import tifffile
+
+    grey = (np.arange(24 * 30).reshape(24, 30) % 251).astype(np.uint8)
+    tifffile.imwrite(tmp_path / "a.tif", grey.astype(np.uint16) * 200)
+    iio.imwrite(tmp_path / "b.png", grey)
+    iio.imwrite(tmp_path / "c.bmp", grey)
+    rgb = np.stack([grey, grey // 2, np.zeros_like(grey)], axis=-1)
+    iio.imwrite(tmp_path / "d.png", rgb)
+    a = read_frame(tmp_path / "a.tif")
+    assert a.dtype == np.float64 and a.shape == (24, 30) and a.max() == 250 * 200
+    np.testing.assert_array_equal(read_frame(tmp_path / "b.png"), grey)
+    np.testing.assert_array_equal(read_frame(tmp_path / "c.bmp"), grey)
+    np.testing.assert_allclose(read_frame(tmp_path / "d.png"), 0.2125 * grey + 0.7154 * (grey // 2))
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("empty.png", b"", "empty"),
+    ("junk.png", b"not an image at all" * 10, "cannot be read"),
+    ("junk.tif", b"II*\x00garbage" * 10, "cannot be read"),
+    ("missing.png", None, "no such file"),
+])
+def test_read_frame_bad_files_name_the_file(tmp_path, name, content, message):
+    path = tmp_path / name
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(ValueError, match=message) as err:
+        read_frame(path)
+    assert name in str(err.value)
+
+
+def test_read_frame_rejects_stacks_and_tiny_images(tmp_path):
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "stack.tif", np.zeros((3, 16, 16), np.uint16), photometric="minisblack")
+    with pytest.raises(ValueError, match="stack.tif.*shape"):
+        read_frame(tmp_path / "stack.tif")
+    np.save(tmp_path / "tiny.npy", np.zeros((4, 40)))
+    with pytest.raises(ValueError, match="tiny.npy.*too small"):
+        read_frame(tmp_path / "tiny.npy")
+    np.save(tmp_path / "nan.npy", np.full((10, 10), np.nan))
+    with pytest.raises(ValueError, match="nan.npy.*NaN"):
+        read_frame(tmp_path / "nan.npy")
+
+
+def test_frame_paths_expands_folders(tmp_path):
+    for name in ("b.tif", "a.PNG", "c.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    assert [p.name for p in frame_paths([tmp_path, tmp_path / "c.txt"])] == ["a.PNG", "b.tif", "c.txt"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no frame"):
+        frame_paths([tmp_path / "empty"])
+    with pytest.raises(ValueError, match="at least one"):
+        frame_paths([])
+
+
+# ---------------------------------------------------------------------------------------------
+# pictures
+
+def test_model_image_fits_gain_and_background():
+    import ipicl
+
+    parts = ipicl.Particles([-3e-4, 3e-4], [0.0, 0.0], [2.5e-3, 2.5e-3], [80e-6, 150e-6])
+    # different gains per particle: illumination varies over a real frame
+    a = ipicl.render(SYSTEM, parts[0], SHAPE, backend="numpy")
+    b = ipicl.render(SYSTEM, parts[1], SHAPE, backend="numpy")
+    obs = 3.0 * a / a.max() + 1.0 * b / b.max() + 0.2
+    model = model_image(SYSTEM, parts, SHAPE, obs)
+    assert np.sqrt(np.mean((model - obs) ** 2)) < 0.02 * obs.std()
+
+
+def test_overlay_and_residual_pictures():
+    img = np.random.default_rng(0).random((300, 900))
+    rgb = overlay(img, [Box(100, 100, 40)], np.array([[100, 100, 42.0], [400, 150, 30.0]]), ["a", "b"],
+                  ["ok", "poor_fit"], max_side=450)
+    assert rgb.shape == (150, 450, 3) and rgb.dtype == np.uint8
+    assert residual_panels(img, img, max_side=600).shape[1] <= 600
+    with pytest.raises(ValueError, match="labels and status"):
+        overlay(img, circles=np.zeros((2, 3)), labels=["one"])
+    with pytest.raises(ValueError, match="max_side"):
+        overlay(img, max_side=10)
+
+
+def test_pi_circles_follow_the_brightest_glare_point():
+    import ipicl
+
+    big = ipicl.Particles(0.0, 0.0, 3e-3, 280e-6)
+    (col, row, d), = pi_circles(SYSTEM, big, SHAPE)
+    c0, r0 = SYSTEM.to_pixels(0.0, 0.0, 3e-3, SHAPE)
+    # a large bubble's reflection disc sits well off its centre, along the scattering plane (x)
+    assert abs(col - c0) > 5 and abs(row - r0) < 1e-6
+    assert d == pytest.approx(SYSTEM.d_pi(3e-3) / SYSTEM.pixel_pitch)
+
+
+# ---------------------------------------------------------------------------------------------
+# batches
+
+def test_fit_frames_api(frames, tmp_path):
+    paths, truths = frames
+    table = fit_frames(paths[:2], SYSTEM, boxes=paths[0].parent / "boxes", workers=1, box_uncertainty_px=1.5,
+                       **FAST)
+    assert set(name for name, _, _ in COLUMNS) <= set(table.keys())
+    assert table["frame"].tolist() == ["f00", "f01"]
+    for k in range(2):
+        assert abs(table["z"][k] - truths[k].z[0]) < 1e-4
+        assert abs(table["d"][k] - truths[k].d[0]) < 10e-6
+    assert not (tmp_path / "particles.csv").exists()
+
+
+def test_fit_frames_boxes_per_frame_as_lists(frames):
+    paths, truths = frames
+    col, row = SYSTEM.to_pixels(truths[0].x, truths[0].y, truths[0].z, SHAPE)
+    box = Box(col[0], row[0], SYSTEM.d_pi(truths[0].z[0]) / SYSTEM.pixel_pitch)
+    table = fit_frames(paths[:1], SYSTEM, boxes=[[box]], workers=1, **FAST)
+    assert table["status"].tolist() == ["ok"]
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(workers=0), "workers"),
+    (dict(workers=2, scheduler="tcp://127.0.0.1:1"), "not both"),
+    (dict(box_uncertainty_px=-1), "box_uncertainty_px"),
+    (dict(sweeps=0), "sweeps"),
+    (dict(resume=True), "resume needs out"),
+    (dict(no_such_setting=1), "no_such_setting"),
+    (dict(d_range=(3e-4, 1e-4)), "d_range"),
+    (dict(detection={"radius": 3}), "detection"),
+    (dict(boxes=[[]]), "one list of Box per frame"),
+])
+def test_fit_frames_bad_settings_name_the_parameter(frames, kwargs, message):
+    paths, _ = frames
+    with pytest.raises(ValueError, match=message):
+        fit_frames(paths[:2], SYSTEM, **kwargs)
+
+
+def test_duplicate_frame_names_are_refused(tmp_path, frames):
+    paths, _ = frames
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / paths[0].name).write_bytes(paths[0].read_bytes())
+    with pytest.raises(ValueError, match="unique"):
+        fit_frames([paths[0], other / paths[0].name], SYSTEM, workers=1)
+
+
+def test_local_processes_give_the_serial_table(frames, tmp_path):
+    paths, _ = frames
+    boxes = paths[0].parent / "boxes"
+    serial = fit_frames(paths[:3], SYSTEM, boxes=boxes, workers=1, **FAST)
+    run = run_frames(paths[:3], SYSTEM, boxes=boxes, workers=2, out=tmp_path, pictures=False, **FAST)
+    assert run.info["execution"]["mode"] == "processes"
+    assert len({f["pid"] for f in run.frames}) >= 1 and all(f["pid"] != run.info["execution"]["pid"]
+                                                            for f in run.frames)
+    _same_tables(serial, run.table())
+
+
+def test_interrupted_run_keeps_what_finished_and_resumes(frames, tmp_path):
+    paths, _ = frames
+    boxes = paths[0].parent / "boxes"
+
+    def stop_after_first(done, total, rec):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_frames(paths[:2], SYSTEM, boxes=boxes, workers=1, out=tmp_path, pictures=False,
+                   progress=stop_after_first, **FAST)
+    info = json.loads((tmp_path / "run.json").read_text())
+    assert info["complete"] is False and info["totals"]["done"] == 1 and info["totals"]["pending"] == 1
+    assert (tmp_path / "particles.csv").read_text().count("\n") == 2  # header + one particle
+    first = (tmp_path / "frames" / "f00.json").stat().st_mtime_ns
+    run = run_frames(paths[:2], SYSTEM, boxes=boxes, workers=1, out=tmp_path, resume=True, pictures=False, **FAST)
+    assert [f["status"] for f in run.frames] == ["skipped", "done"]
+    assert (tmp_path / "frames" / "f00.json").stat().st_mtime_ns == first
+    assert run.info["complete"] is True and len(run.rows) == 2
+    with pytest.raises(ValueError, match="other inputs or settings"):
+        run_frames(paths[:2], SYSTEM, boxes=boxes, workers=1, out=tmp_path, resume=True, pictures=False,
+                   **{**FAST, "sweeps": 2})
+
+
+def test_dask_local_cluster_two_workers_four_frames(frames, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    paths, _ = frames
+    boxes = paths[0].parent / "boxes"
+    serial = fit_frames(paths, SYSTEM, boxes=boxes, workers=1, **FAST)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=40) as cluster:
+        run = run_frames(paths, SYSTEM, boxes=boxes, scheduler=cluster.scheduler_address, out=tmp_path,
+                         pictures=False, **FAST)
+    assert run.info["execution"]["mode"] == "dask" and run.info["totals"]["done"] == 4
+    _same_tables(serial, run.table())
+    assert len(json.loads((tmp_path / "run.json").read_text())["frames"]) == 4
+
+
+def test_unreachable_scheduler_is_a_clear_error(frames):
+    pytest.importorskip("distributed")
+    paths, _ = frames
+    import dask
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
+        with pytest.raises(ValueError, match="scheduler"):
+            fit_frames(paths[:1], SYSTEM, scheduler="tcp://127.0.0.1:9", **FAST)
+
+
+@pytest.mark.slow
+def test_fifty_frame_synthetic_experiment_in_parallel(tmp_path):
+    """A whole experiment: 50 frames of 3 bubbles, local processes, accuracy against the truth."""
+    paths, truths = make_frames(tmp_path / "exp", 50, particles=3, seed=100)
+    run = run_frames(paths, SYSTEM, boxes=tmp_path / "exp" / "boxes", out=tmp_path / "fit", box_uncertainty_px=1.5,
+                     sweeps=2)
+    assert run.info["totals"]["done"] == 50 and len(run.rows) == 150
+    err_z = []
+    for path, truth in zip(paths, truths):
+        rows = [r for r in run.rows if r["frame"] == path.stem]
+        z = np.array([r["z"] for r in rows])
+        err_z.extend(np.abs(z - truth.z))
+    assert np.median(err_z) < 50e-6
+    assert len(list((tmp_path / "fit" / "pictures").glob("*_overlay.png"))) == 50
