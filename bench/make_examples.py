@@ -26,6 +26,29 @@ def demo_tracers(n=120, shape=(1024, 1280), seed=2026):
                                            "amplitude_im": amp.imag})
 
 
+def system_files():
+    """The presets as TOML files, and an assumed system for the fj_ipi frames."""
+    import math
+
+    from ipicl.systemfile import save_system
+
+    systems = OUT / "systems"
+    systems.mkdir(exist_ok=True)
+    save_system(presets.bubble_tank(), systems / "bubble_tank.toml",
+                "ipicl preset bubble_tank: the paper's bubble experiment, made self-consistent (docs/optics.md)")
+    save_system(presets.single_lens(), systems / "single_lens.toml",
+                "ipicl preset single_lens: the paper's single-lens validation case (section 3.3)")
+    fj = presets.single_lens(
+        focal_length=0.105, aperture_diameter=0.105 / 8, sensor_distance=0.2, pixel_pitch=5.3e-6,
+        sensor_shape=(1024, 1280), scattering_angle=math.radians(60.0), relative_index=1.333, n_medium=1.0)
+    save_system(fj, systems / "fj_ipi.toml",
+                "Optical system for the fj_ipi frames (../shared/data/fj_ipi): water droplets in air at 60 deg,\n"
+                "105 mm lens, 1280 x 1024 sensor (published).\n"
+                "ASSUMED (not published with the frames): wavelength 532 nm, pixel pitch 5.3 um, f/8,\n"
+                "sensor 200 mm behind the lens, perpendicular polarisation.")
+
+
 if __name__ == "__main__":
     OUT.mkdir(exist_ok=True)
     demo_tracers()
+    system_files()

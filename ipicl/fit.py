@@ -346,26 +346,27 @@ def _polish(prob, st, p2):
         ds = p2[3] + np.arange(-half, half + 1e-15, period / 4)
         ds = ds[(ds >= lo_all[3]) & (ds <= hi_all[3])]
         vals = np.array([prob.p_coherent(np.r_[p2[:3], d]) for d in ds]) if ds.size else np.array([])
-        order = np.argsort(vals)[:2]
+        order = np.argsort(vals)[:1]
         starts = [np.r_[p2[:3], ds[k]] for k in order] or [p2]
     width = period / 3 if period else 0.5e-6
 
-    def local(start):
+    def local(start, budget):
         lo, hi = lo_all.copy(), hi_all.copy()
         lo[3] = max(lo_all[3], start[3] - width)
         hi[3] = min(hi_all[3], start[3] + width)
-        return _minimise(prob.p_coherent, np.clip(start, lo, hi), lo, hi, st.local_algorithm, st.polish_evals, st.xtol)
+        return _minimise(prob.p_coherent, np.clip(start, lo, hi), lo, hi, st.local_algorithm, budget, st.xtol)
 
     best_p, best_f = p2, prob.p_coherent(p2)
     for start in starts:
-        p, fp = local(start)
+        p, fp = local(start, st.polish_evals)
         if fp < best_f:
             best_p, best_f = p, fp
     if period:
-        # with x, y, z refined the neighbouring fringe branches compare fairly: walk while better
+        # with x, y, z refined the neighbouring fringe branches compare fairly: a short local
+        # search on each side, walking on while that is better
         for step in (-period, period):
             for _ in range(3):
-                p, fp = local(best_p + np.array([0, 0, 0, step]))
+                p, fp = local(best_p + np.array([0, 0, 0, step]), max(10, st.polish_evals // 3))
                 if fp >= best_f:
                     break
                 best_p, best_f = p, fp
@@ -440,14 +441,19 @@ def _solve(prob, st, t0, start=None, refine_only=False):
                 p0[3] = d_new
             d_glob = p0[3]
         initial["d"] = d_glob
-        p1, _ = _minimise(prob.p_pos, p0, prob.lower, prob.upper, st.local_algorithm, st.stage1_evals, st.xtol)
+        # keep d in the basin the global search found: P_pos barely sees d, and P_dia of an aliased
+        # PI has neighbouring minima a local search would wander into
+        reach = 2 * (st.d_range[1] - st.d_range[0]) / max(st.grid_steps - 1, 1)
+        lo1, hi1 = prob.lower.copy(), prob.upper.copy()
+        lo1[3], hi1[3] = max(lo1[3], d_glob - reach), min(hi1[3], d_glob + reach)
+        p1, _ = _minimise(prob.p_pos, p0, lo1, hi1, st.local_algorithm, st.stage1_evals, st.xtol)
         x, y = p1[0], p1[1]
 
         def stage2(v):
             p = np.array([x, y, v[0], v[1]])
             return prob.p_pos(p) + prob.p_dia(p)
 
-        zd_lo, zd_hi = prob.lower[2:], prob.upper[2:]
+        zd_lo, zd_hi = lo1[2:], hi1[2:]
         zd, f2 = _minimise(stage2, [p1[2], d_glob], zd_lo, zd_hi, st.local_algorithm, st.stage2_evals, st.xtol)
         final = np.array([x, y, zd[0], zd[1]])
         unc = dict(x=float("nan"), y=float("nan"), z=float("nan"), d=float("nan"))

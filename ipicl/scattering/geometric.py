@@ -15,6 +15,7 @@ fringes of the rays (B&H time factor exp(-i omega t)).
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+import functools
 import math
 
 import numpy as np
@@ -241,7 +242,20 @@ def trace_rays(m, theta, orders=(0, 1, 2)):
     """
     m = _validate.relative_index(m)
     theta = _validate.angles(theta)
-    fams = _families(m, _validate.orders(orders))
+    orders = _validate.orders(orders)
+    if theta.size <= 8:
+        # an optimiser revisits the same angles (x fixed while z and d move): memoise small calls
+        return _trace_rays_memo(m, tuple(orders), theta.tobytes())
+    return _trace_rays(m, theta, orders)
+
+
+@functools.lru_cache(maxsize=1024)
+def _trace_rays_memo(m, orders, theta_bytes):
+    return _trace_rays(m, np.frombuffer(theta_bytes, dtype=np.float64).copy(), orders)
+
+
+def _trace_rays(m, theta, orders):
+    fams = _families(m, orders)
     n_f, n_t = len(fams), theta.size
     exists = np.zeros((n_f, n_t), dtype=bool)
     tau = np.zeros((n_f, n_t))

@@ -1,0 +1,123 @@
+"""Paper table 2 protocol: dense frames of 20 particles, FFT+BB against the frame inverse problem.
+
+Usage: python bench/table2.py [--frames 10] [--workers 2] [--noise-var 0.1]
+
+Frames from ``ipicl.synth.dense_frame`` (bubble preset, 20 particles, d in [20, 300] um, z in
+[1, 8] mm, source density about 0.27, noise of ``synth.add_noise``). Boxes: ground truth plus
+errors uniform in +-1 px (centre and diameter), the same draws times 5 for +-5 px; FFT+BB uses the
++-1 px boxes. Reported: median |error| of x, y, z, d, d outliers (> 10 um), improvement factors,
+wall time per frame (one core per worker), and the error against cumulative IoA (fig. 18).
+"""
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = {"FFT+BB (+-1 px)": "(6.45, 6.45), 81.4, 34.4, 25 outliers",
+         "InvP (+-1 px)": "(1.68, 1.77), 3.15, 0.72, 5 outliers",
+         "InvP (+-5 px)": "(10.5, 14.4), 61.8, 2.81, 10 outliers"}
+SHAPE = (560, 560)
+
+
+def run_frame(args):
+    seed, noise_var, n = args
+    import ipicl
+    from ipicl import presets, synth
+
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=n, shape=SHAPE, seed=seed, noise_var=noise_var)
+    rng = np.random.default_rng(seed + 1)
+    err = rng.uniform(-1, 1, (n, 3))
+    col, row = system.to_pixels(truth.x, truth.y, truth.z, SHAPE)
+    d_px = system.d_pi(truth.z) / system.pixel_pitch
+    out = dict(truth=np.c_[truth.x, truth.y, truth.z, truth.d], ioa=synth.cumulative_ioa(system, truth, SHAPE),
+               density=synth.source_density(system, truth, SHAPE))
+    boxes1 = [ipicl.Box(c + e[0], r + e[1], d + e[2]) for c, r, d, e in zip(col, row, d_px, err)]
+    fft = []
+    for b in boxes1:
+        try:
+            res = ipicl.baseline.fft_bb(img, system, b)
+            x, y = system.from_pixels(b.x_px, b.y_px, res.z, SHAPE)
+            fft.append((float(x), float(y), res.z, res.d))
+        except ValueError:
+            fft.append((np.nan,) * 4)
+    out["FFT+BB (+-1 px)"] = (np.array(fft), 0.0)
+    for label, scale in (("InvP (+-1 px)", 1), ("InvP (+-5 px)", 5)):
+        boxes = [ipicl.Box(c + scale * e[0], r + scale * e[1], d + scale * e[2]) for c, r, d, e in zip(col, row, d_px, err)]
+        t0 = time.perf_counter()
+        res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=float(scale))
+        P = res.particles
+        out[label] = (np.c_[P.x, P.y, P.z, P.d], time.perf_counter() - t0)
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=10)
+    parser.add_argument("--particles", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--noise-var", type=float, default=0.1)
+    parser.add_argument("--seed", type=int, default=700)
+    parser.add_argument("--out-dir", default=str(ROOT / "bench" / "results"))
+    args = parser.parse_args()
+    t0 = time.perf_counter()
+    jobs = [(args.seed + 10 * i, args.noise_var, args.particles) for i in range(args.frames)]
+    with ProcessPoolExecutor(args.workers) as ex:
+        frames = list(ex.map(run_frame, jobs))
+    elapsed = time.perf_counter() - t0
+    truth = np.concatenate([f["truth"] for f in frames])
+    ioa = np.concatenate([f["ioa"] for f in frames])
+    labels = list(PAPER)
+    lines = [
+        "# Table 2 protocol: dense frames (bubble preset)",
+        "",
+        f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
+        f"- command: `python bench/table2.py {' '.join(sys.argv[1:])}`".rstrip(),
+        f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
+        f"total {elapsed / 60:.1f} min",
+        f"- {args.frames} frames x {args.particles} particles, {SHAPE[1]} x {SHAPE[0]} px, source density "
+        f"{np.mean([f['density'] for f in frames]):.2f} (mean), noise variance {args.noise_var}",
+        "",
+        "| method | x (um) | y (um) | z (um) | d (um) | d outliers | s / frame | paper |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    meds = {}
+    for label in labels:
+        est = np.concatenate([f[label][0] for f in frames])
+        err = np.abs(est - truth) * 1e6
+        med = np.nanmedian(err, axis=0)
+        meds[label] = med
+        outliers = int(np.sum(~(err[:, 3] <= 10)))
+        secs = np.median([f[label][1] for f in frames])
+        lines.append(f"| {label} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.2f} | {med[3]:.3f} | {outliers} / {len(err)} | "
+                     f"{secs:.1f} | {PAPER[label]} |")
+    lines += ["", "Improvement factors over FFT+BB (+-1 px):", "", "| method | x | y | z | d |", "| --- | ---: | ---: | ---: | ---: |"]
+    for label in labels[1:]:
+        f = meds[labels[0]] / meds[label]
+        lines.append(f"| {label} | {f[0]:.1f} | {f[1]:.1f} | {f[2]:.1f} | {f[3]:.1f} |")
+    lines += ["", "Median |d error| (um) against cumulative IoA (fig. 18):", "", "| IoA | n | FFT+BB | InvP +-1 px |", "| --- | ---: | ---: | ---: |"]
+    fft_d = np.abs(np.concatenate([f[labels[0]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
+    inv_d = np.abs(np.concatenate([f[labels[1]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
+    for lo, hi in ((0, 1e-9), (1e-9, 0.1), (0.1, 0.3), (0.3, 0.6), (0.6, 1.01)):
+        sel = (ioa >= lo) & (ioa < hi)
+        if sel.any():
+            lines.append(f"| {lo:.1f}-{min(hi, 1):.1f} | {sel.sum()} | {np.nanmedian(fft_d[sel]):.2f} | {np.nanmedian(inv_d[sel]):.3f} |")
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table2.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
