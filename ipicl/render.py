@@ -365,7 +365,7 @@ def _apply_field_phase(field, geo):
 
 def render(system, scene, shape=None, *, mode="intensity", precision="single", queue=None,
            window=None, oversample=1, terms=10, footprint=1.25, margin=8.0, backend=None,
-           fast_math=False):
+           fast_math=False, groups=None):
     """Render a camera frame (or a window of it) of tracers, particles or raw emitters.
 
     Parameters
@@ -400,6 +400,8 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
         ``None``: OpenCL unless ``IPICL_OPENCL=0``.
     fast_math : bool
         Build the OpenCL kernels with ``-cl-fast-relaxed-math``.
+    groups : array_like of int, optional
+        Render only the emitters of these groups (particle or tracer indices): per-particle images.
 
     Returns
     -------
@@ -422,6 +424,9 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
         raise ValueError(f"scene must be Tracers, Particles or Emitters, got {type(scene).__name__}")
     shape, region = _region(system, shape, window)
     em = scene.emitters(system)
+    if groups is not None:
+        keep = np.isin(em.group, np.asarray(groups, dtype=np.int64))
+        em = type(em)(em.x[keep], em.y[keep], em.z[keep], em.amplitude[keep], em.group[keep])
     geo = _Geometry(system, em, shape, region, int(oversample), terms, footprint, margin)
     use_cl = backend == "opencl" or (backend is None and _cl.opencl_enabled())
     if use_cl:

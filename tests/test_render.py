@@ -219,3 +219,17 @@ def test_z_outside_medium_rejected():
     system = presets.bubble_tank()
     with pytest.raises(ValueError, match="z must be"):
         ipicl.render(system, ipicl.Tracers(0.0, 0.0, -1.0), (16, 16), backend="numpy")
+
+
+def test_per_group_images_add_up(queue):
+    system = presets.bubble_tank()
+    scene = ipicl.Particles([-2e-4, 1e-4, 3e-4], [0.0, 5e-5, -1e-4], [3e-3, 4e-3, 5e-3], [60e-6, 120e-6, 200e-6])
+    shape = (140, 160)
+    full = ipicl.render(system, scene, shape, mode="incoherent_intensity", queue=queue, precision="double")
+    parts = [ipicl.render(system, scene, shape, mode="incoherent_intensity", queue=queue, precision="double",
+                          groups=[g]) for g in range(3)]
+    assert all(p.any() for p in parts)
+    assert rel_l2(sum(parts), full) < 1e-12
+    alone = ipicl.render(system, scene[1], shape, mode="field", backend="numpy")
+    group = ipicl.render(system, scene, shape, mode="field", backend="numpy", groups=[1])
+    assert rel_l2(group, alone) < 1e-12
