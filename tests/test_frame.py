@@ -59,8 +59,9 @@ def test_cluster_splitting_is_exact():
 
 @pytest.mark.xfail(strict=True, reason=(
     "issue 5 open: in this noise-free 5-particle frame (cumulative IoA up to 0.21) x, y and z meet the "
-    "single-particle tolerances but d of the two most overlapped particles is off by 1.8 and 2.1 um "
-    "(tolerance 1 um): the one-particle-at-a-time sweeps stop in a local minimum of the cluster"))
+    "single-particle tolerances but d of two overlapped particles ends 1.06 and 1.07 um off, three "
+    "fringe-phase branches (tolerance 1 um): the one-particle-at-a-time sweeps stop in a local minimum "
+    "of the cluster"))
 def test_five_particle_overlapping_frame():
     system = presets.bubble_tank()
     shape = (220, 260)
