@@ -359,7 +359,7 @@ def cmd_fit(args):
     run = run_frames(args.frames, system, boxes=args.boxes, workers=args.workers, scheduler=args.scheduler,
                      out=out, resume=args.resume, box_uncertainty_px=args.box_uncertainty_px, sweeps=args.sweeps,
                      detection=detection, pictures=not args.no_pictures, max_side=args.picture_size,
-                     device=args.device, progress=progress, command=["ipicl", *sys.argv[1:]], **settings)
+                     device=args.device, progress=progress, command=["ipicl", *args.argv], **settings)
     tot = run.info["totals"]
     ok = tot["done"] + tot["skipped"]
     for f in run.failed:
@@ -603,11 +603,32 @@ examples:
 
 
 def main(argv=None):
-    """Entry point of the ``ipicl`` console script."""
+    """Entry point of the ``ipicl`` console script.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments after the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        Exit code: 0 success, 1 an error reported on stderr (or ``fit`` fitted no frame),
+        130 interrupted. Syntax errors and ``--help`` exit through ``SystemExit`` (argparse).
+
+    Examples
+    --------
+    >>> from ipicl.cli import main
+    >>> main(["system", "show", "--preset", "single_lens"])  # doctest: +ELLIPSIS
+    wavelength_m = ...
+    0
+    """
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     if not getattr(args, "func", None):
-        parser.parse_args([*(argv if argv is not None else sys.argv[1:]), "--help"])
+        parser.parse_args([*argv, "--help"])
         return 2
     try:
         return args.func(args)

@@ -191,10 +191,11 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
     """The rendered frame model with one gain per particle and a common background offset.
 
     The inverse problem fits each particle with its own gain and offset (illumination varies over
-    a frame); the picture does the same, so that the residual shows shape, not brightness: each
-    particle's field is rendered on its own window, scaled by the least-squares gain of its
-    intensity against the observed disc (less the background), and the scaled fields are summed
-    coherently.
+    a frame); the picture does the same, so that the residual shows shape, not brightness. The
+    background is the frame outside all PI discs, smoothed over a PI diameter (it follows
+    illumination gradients); each particle's field is rendered on its own window, scaled by the
+    least-squares gain of its intensity against the observed disc less the background, and the
+    scaled fields are summed coherently.
 
     Parameters
     ----------
@@ -218,9 +219,10 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
     >>> from ipicl import presets
     >>> s = presets.bubble_tank()
     >>> p = ipicl.Particles(0.0, 0.0, 3e-3, 100e-6)
-    >>> obs = 5.0 * ipicl.render(s, p, (96, 96), backend="numpy") + 2.0
+    >>> clean = ipicl.render(s, p, (96, 96), backend="numpy")
+    >>> obs = 5.0 * clean / clean.max() + 2.0
     >>> model = model_image(s, p, (96, 96), obs)
-    >>> bool(np.abs(model - obs).max() < 1e-6 * obs.max())
+    >>> bool(np.abs(model - obs).max() < 1e-3 * obs.max())
     True
     """
     from .render import footprints, render
@@ -237,11 +239,11 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
     covered = np.zeros(shape, bool)
     discs = []
     for x, y, d in zip(np.atleast_1d(col), np.atleast_1d(row), d_px):
-        disc = (rr - y) ** 2 + (cc - x) ** 2 <= (0.5 * d) ** 2
-        covered |= disc
-        discs.append(disc)
-    # the background is what no PI covers; a frame covered everywhere falls back to its dark end
-    background = float(np.median(obs[~covered])) if (~covered).any() else float(np.percentile(obs, 5))
+        dist2 = (rr - y) ** 2 + (cc - x) ** 2
+        discs.append(dist2 <= (0.5 * d) ** 2)
+        # the background stays clear of the PIs' blurred rims and of glare-point offsets
+        covered |= dist2 <= (0.6 * d + 3) ** 2
+    background = _background(obs, covered, float(np.nanmax(d_px)) if np.isfinite(d_px).any() else 8.0)
     field = np.zeros(shape, np.complex128)
     for i in range(len(particles)):
         one = particles[i]
@@ -260,10 +262,29 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
         inten = np.abs(e) ** 2
         mask = discs[i][r0:r0 + nr, c0:c0 + nc]
         den = float((inten[mask] ** 2).sum())
-        gain = max(0.0, float(((obs[r0:r0 + nr, c0:c0 + nc][mask] - background) * inten[mask]).sum()) / den) \
-            if den > 0 else 0.0
+        excess = obs[r0:r0 + nr, c0:c0 + nc][mask] - background[r0:r0 + nr, c0:c0 + nc][mask]
+        gain = max(0.0, float((excess * inten[mask]).sum()) / den) if den > 0 else 0.0
         field[r0:r0 + nr, c0:c0 + nc] += np.sqrt(gain) * e
     return np.abs(field) ** 2 + background
+
+
+def _background(obs, covered, scale_px):
+    """Smooth background: the frame outside the PI discs, Gaussian-averaged over a PI diameter.
+
+    Real frames have illumination gradients: a single offset would leave each PI on the wrong
+    base. A frame covered everywhere falls back to its 5th percentile.
+    """
+    from scipy import ndimage
+
+    free = (~covered).astype(np.float64)
+    if free.sum() < 0.05 * free.size:
+        return np.full(obs.shape, float(np.percentile(obs, 5)))
+    sigma = max(4.0, scale_px)
+    num = ndimage.gaussian_filter(obs * free, sigma, mode="nearest")
+    den = ndimage.gaussian_filter(free, sigma, mode="nearest")
+    fallback = float(np.median(obs[covered == 0]))
+    # where no free pixel lies within a few sigma the ratio is noise: use the free pixels' median
+    return np.where(den > 1e-3, num / np.maximum(den, 1e-3), fallback)
 
 
 def _diverging(values, limit):

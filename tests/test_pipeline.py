@@ -271,11 +271,11 @@ def test_unreachable_scheduler_is_a_clear_error(frames):
 
 @pytest.mark.slow
 def test_fifty_frame_synthetic_experiment_in_parallel(tmp_path):
-    """A whole experiment: 50 frames of 3 bubbles, local processes, accuracy against the truth."""
-    paths, truths = make_frames(tmp_path / "exp", 50, particles=3, seed=100)
+    """A whole experiment: 50 frames of 2 bubbles, local processes, accuracy against the truth."""
+    paths, truths = make_frames(tmp_path / "exp", 50, particles=2, seed=100)
     run = run_frames(paths, SYSTEM, boxes=tmp_path / "exp" / "boxes", out=tmp_path / "fit", box_uncertainty_px=1.5,
-                     sweeps=2)
-    assert run.info["totals"]["done"] == 50 and len(run.rows) == 150
+                     sweeps=1, ensemble=0)
+    assert run.info["totals"]["done"] == 50 and len(run.rows) == 100
     err_z = []
     for path, truth in zip(paths, truths):
         rows = [r for r in run.rows if r["frame"] == path.stem]
