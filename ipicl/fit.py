@@ -516,11 +516,15 @@ def _finish(prob, st, t0, initial, final, unc):
     status, message = "ok", ""
     span = prob.upper - prob.lower
     on_bound = (np.abs(final - prob.lower) < 1e-3 * span) | (np.abs(final - prob.upper) < 1e-3 * span)
-    if -p_coh < 0.05:
-        status, message = "poor_fit", f"SSIM of the fitted image {-p_coh:.2f} < 0.05"
-    elif on_bound.any():
+    poor = -p_coh < 0.05
+    if on_bound.any():
+        # the bound is the likelier cause of a poor fit too: report it first
         names = [n for n, b in zip("xyzd", on_bound) if b]
         status, message = "at_bound", f"{', '.join(names)} on the bound of the search interval"
+        if poor:
+            message += f"; SSIM of the fitted image {-p_coh:.2f} < 0.05"
+    elif poor:
+        status, message = "poor_fit", f"SSIM of the fitted image {-p_coh:.2f} < 0.05"
     return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
                        dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia), prob.evals,
                        time.perf_counter() - t0, initial, message)
