@@ -18,6 +18,7 @@ magnitude there, numerics.md B.4).
 """
 
 from dataclasses import dataclass
+import functools
 import math
 
 import numpy as np
@@ -272,6 +273,7 @@ def clear_cache():
     >>> clear_cache()
     """
     _TABLES.clear()
+    _emitter_table_memo.cache_clear()
 
 
 def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
@@ -334,6 +336,19 @@ def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
     if x.max() > _X_MAX:
         raise ValueError(f"d gives a size parameter pi d n / lambda up to {x.max():.4g}; "
                          f"the model is validated up to {_X_MAX:g} (d <= {_X_MAX * wavelength / (math.pi * n_medium):.4g} m)")
+    if x.size <= 8:
+        # an optimiser evaluates the same particle in several functionals: memoise small calls
+        out = _emitter_table_memo(m, pol, orders, threshold, x.tobytes(), theta.tobytes())
+        return tuple(a.copy() for a in out)
+    return _emitter_table(m, pol, orders, threshold, x, theta)
+
+
+@functools.lru_cache(maxsize=512)
+def _emitter_table_memo(m, pol, orders, threshold, x_bytes, theta_bytes):
+    return _emitter_table(m, pol, orders, threshold, np.frombuffer(x_bytes), np.frombuffer(theta_bytes))
+
+
+def _emitter_table(m, pol, orders, threshold, x, theta):
     key = (m, pol, orders)
     table = _TABLES.get(key)
     if table is None:
