@@ -73,6 +73,11 @@ class FitSettings:
         Passed to :func:`ipicl.render`.
     seed : int
         Seed of the ensemble perturbations.
+    box_reference : {"particle", "brightest"}
+        What a box's centre marks: the particle centre's image (the chief ray through the
+        aperture centre, ``system.to_pixels(x, y, z)``), or the centre of the brightest glare
+        point's disc, which is what a detector finds on a double-disc PI (``ipicl.detect``). The
+        two differ by ``w d / 2`` in x, up to ~15 px for a 300 um bubble.
     """
 
     d_range: tuple = (20e-6, 300e-6)
@@ -96,6 +101,7 @@ class FitSettings:
     queue: object = None
     terms: int = 10
     seed: int = 0
+    box_reference: str = "particle"
 
     def __post_init__(self):
         lo, hi = self.d_range
@@ -105,6 +111,8 @@ class FitSettings:
             raise ValueError(f"local_algorithm must be one of {LOCAL_ALGORITHMS}, got {self.local_algorithm!r}")
         if self.observable not in ("intensity", "modulus"):
             raise ValueError(f"observable must be 'intensity' or 'modulus', got {self.observable!r}")
+        if self.box_reference not in ("particle", "brightest"):
+            raise ValueError(f"box_reference must be 'particle' or 'brightest', got {self.box_reference!r}")
         if self.global_search not in ("grid", "direct"):
             raise ValueError(f"global_search must be 'grid' or 'direct', got {self.global_search!r}")
         for name in ("direct_evals", "stage1_evals", "stage2_evals", "grid_steps", "grid_candidates",
@@ -320,6 +328,24 @@ def _global_diameter(prob, st, base=None):
     return float(best_d)
 
 
+def _recentre_on_particle(prob, d):
+    """Move the x guess and bounds from the brightest glare point's disc to the particle centre.
+
+    A glare point at ``w`` (radii, along e_theta = -x) images at ``x_p - w d / 2``; once the global
+    search has a diameter the offset of the brightest one is known.
+    """
+    from .scattering import glare_points
+
+    theta = float(prob.system.scattering_angle_at(prob.x0, prob.z0))
+    g = glare_points(prob.system, d, theta)
+    if g.w.size == 0:
+        return
+    shift = 0.5 * d * float(g.w[int(np.argmax(np.abs(g.amplitude)))])
+    prob.x0 += shift
+    prob.lower[0] += shift
+    prob.upper[0] += shift
+
+
 def _fringe_period(system, d):
     """Change of d (m) that turns the fringe phase by one period (relative glare-point phase)."""
     from .scattering import glare_points
@@ -432,6 +458,9 @@ def _solve(prob, st, t0, start=None, refine_only=False):
                                                                                prob.lower, prob.upper)))
         if start is None:
             d_glob = _global_diameter(prob, st)
+            if st.box_reference == "brightest":
+                _recentre_on_particle(prob, d_glob)
+                initial["x"] = prob.x0
             p0 = [prob.x0, prob.y0, prob.z0, d_glob]
         else:
             p0 = np.clip(np.asarray(start, float), prob.lower, prob.upper)

@@ -224,6 +224,9 @@ def fit_one_frame(task):
         t2 = time.perf_counter()
         out["seconds"]["detect"] = t2 - t1
         stage = "fit"
+        if spec is None:
+            # the detector finds the brightest glare point's disc, not the particle centre's image
+            settings.setdefault("box_reference", "brightest")
         res = fit_frame(image, system, boxes, box_uncertainty_px=task["box_uncertainty_px"],
                         sweeps=task["sweeps"], **settings)
         out["rows"] = _rows(task["key"], system, image.shape, boxes, res)

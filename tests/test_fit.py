@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import ipicl
+import ipicl.scattering
 from ipicl import presets
 from ipicl.fit import fit_particle
 
@@ -72,3 +73,19 @@ def test_bad_inputs(kwargs, match):
     image, box = args.pop("image"), args.pop("box")
     with pytest.raises(ValueError, match=match):
         fit_particle(image, system, box, **args)
+
+
+def test_box_on_the_brightest_glare_point_disc():
+    system = presets.bubble_tank()
+    shape = (200, 200)
+    z, d = 6.0e-3, 260e-6  # unaliased: the aliasing limit at 6 mm is 361 um
+    x, y = system.from_pixels(100.0, 100.0, z, shape)
+    img = observed(system, ipicl.Particles(x, y, z, d), shape, 0.02, np.random.default_rng(5))
+    g = ipicl.scattering.glare_points(system, d, float(system.scattering_angle_at(x, z)))
+    w = g.w[int(np.argmax(np.abs(g.amplitude)))]
+    col, row = system.to_pixels(x - w * d / 2, y, z, shape)  # what a detector sees
+    assert abs(float(col) - 100.0) > 10
+    box = ipicl.Box(float(col) + 0.5, float(row) - 0.5, system.d_pi(z) / system.pixel_pitch + 0.5)
+    fit = fit_particle(img, system, box, box_reference="brightest")
+    assert abs(fit.x - x) < 0.5 * system.object_pixel_size
+    assert abs(fit.d - d) < 1e-6
