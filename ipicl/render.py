@@ -264,9 +264,10 @@ def _render_opencl(geo, mode, precision, queue, terms, fast_math):
     ylen = np.repeat(nrows, L)
     xoff = np.concatenate(([0], np.cumsum(xlen)[:-1]))
     yoff = np.concatenate(([0], np.cumsum(ylen)[:-1]))
-    # a power-of-two scale keeps the tables near 1 whatever the amplitudes; undone in float64 below
+    # a power-of-two scale keeps the tables near 1 whatever the amplitudes; undone exactly below
     peak = float(np.max(np.abs(geo.x_c)))
-    scale = 2.0 ** np.round(np.log2(peak)) if peak > 0 else 1.0
+    exponent = int(np.round(np.log2(peak))) if peak > 0 else 0
+    scale = 2.0 ** exponent
     xr, xi = _tables(queue, real, real_name, geo.x_c / scale, geo.x_q, geo.x_u0, geo.du, lo_c, xlen, xoff)
     yr, yi = _tables(queue, real, real_name, geo.y_c, geo.y_q, geo.y_u0, geo.du, lo_r, ylen, yoff)
 
@@ -288,21 +289,22 @@ def _render_opencl(geo, mode, precision, queue, terms, fast_math):
                    buf(em_mask), xr, xi, yr, yi, out_buf, np.int32(pad_c))
     cl.enqueue_copy(queue, out, out_buf)
     power = 2 if mode in ("intensity", "incoherent_intensity") else 1
-    return _finish(_unscale(out[:nrf, :ncf], scale ** power, real), mode)
+    return _finish(_unscale(out[:nrf, :ncf], power * exponent, real), mode)
 
 
-def _unscale(out, factor, real):
-    """Multiply back the table scale in float64; fail clearly where the result leaves ``real``'s range."""
-    if factor == 1.0:
+def _unscale(out, exponent, real):
+    """Multiply by 2**exponent in place (exact); fail clearly where the result leaves ``real``'s range."""
+    if exponent == 0 or out.size == 0:
         return out
-    big = out.astype(np.float64) * factor
     info = np.finfo(real)
-    top = float(np.max(np.abs(big))) if big.size else 0.0
-    if top > float(info.max) or (0 < top < float(info.tiny) * 2 ** 24):
+    raw = max(float(out.max()), -float(out.min()))
+    log_top = np.log2(raw) + exponent if raw > 0 else -np.inf
+    if log_top > np.log2(float(info.max)) or (raw > 0 and log_top < np.log2(float(info.tiny)) + 24):
         raise ValueError(
-            f"amplitude: the image values (max {top:.3g}) leave the range of {info.dtype} "
+            f"amplitude: the image values (max 2^{log_top:.1f}) leave the range of {info.dtype} "
             f"({info.tiny:.3g} .. {info.max:.3g}); use precision='double' or rescale the amplitudes")
-    return big.astype(real)
+    np.ldexp(out, exponent, out=out)
+    return out
 
 
 def _tables(queue, real, real_name, c, q, u0, du, j0, length, offset):
@@ -433,9 +435,17 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
         q = _cl.get_queue(queue)
         img = _render_opencl(geo, mode, precision, q, terms, fast_math)
     else:
-        img = _render_numpy(geo, mode)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
+            img = _render_numpy(geo, mode)
     if mode == "field":
-        return _apply_field_phase(img, geo)
+        img = _apply_field_phase(img, geo)
+        probe = float(np.abs(img).max()) if img.size else 0.0
+    else:
+        probe = float(img.max()) if img.size else 0.0
+    if not np.isfinite(probe):
+        raise ValueError("amplitude: the rendered values overflow (|amplitude| too large for the field scale)")
+    if mode == "field":
+        return img
     s = int(oversample)
     if s > 1:
         nr, nc = region[2], region[3]

@@ -203,3 +203,9 @@ def test_footprint_edge_decided_in_float32(queue):
     # pixel (88, 131) lies at 0.9999987 of the footprint radius
     assert abs(single[88, 131] - double[88, 131]) <= 1e-4 * np.abs(double).max()
     assert err <= RENDER_RTOL["single"]
+
+
+def test_overflowing_amplitude_is_an_error_not_inf():
+    system = presets.bubble_tank()
+    with pytest.raises(ValueError, match="amplitude"):
+        ipicl.render(system, ipicl.Tracers(0.0, 0.0, 4e-3, 1e200), (32, 32), backend="numpy")
