@@ -17,24 +17,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
-from ipicl.detect import boxes_from_csv, detect
+from ipicl.detect import boxes_from_csv, detect, match_circles
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "fj_ipi"
 TOLERANCE_PX = 15.0
 
 
-def match(det, gt, tol=TOLERANCE_PX):
-    """One-to-one matching of (K, 3) and (L, 3) arrays (x, y, r): pairs of indices within tol."""
-    if len(det) == 0 or len(gt) == 0:
-        return np.zeros((0, 2), int)
-    dist = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
-    cost = np.where(dist <= tol, dist, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    ok = cost[rows, cols] <= tol
-    return np.stack([rows[ok], cols[ok]], axis=1)
 
 
 def as_array(boxes):
@@ -42,7 +32,7 @@ def as_array(boxes):
 
 
 def frame_stats(det, gt):
-    pairs = match(det, gt)
+    pairs = match_circles(det, gt, TOLERANCE_PX)
     tp = len(pairs)
     p = tp / len(det) if len(det) else 0.0
     r = tp / len(gt) if len(gt) else 0.0

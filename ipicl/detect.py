@@ -36,7 +36,7 @@ from scipy import special
 
 from .box import Box
 
-__all__ = ["detect", "boxes_from_csv", "boxes_from_labelme"]
+__all__ = ["detect", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
 
 # Defaults: see docs/detection.md for the reasoning behind each value.
 DEFAULT_MIN_RADIUS_PX = 8.0
@@ -540,3 +540,37 @@ def boxes_from_labelme(path):
                              f"(centre and rim points coincide or are not finite)")
         boxes.append(Box(cx, cy, 2.0 * radius))
     return boxes
+
+
+def match_circles(detected, truth, tolerance_px):
+    """One-to-one matching of detected and true circles by centre distance (Hungarian).
+
+    Parameters
+    ----------
+    detected, truth : ndarray of shape (K, 3) and (L, 3)
+        Columns x, y, r (pixels).
+    tolerance_px : float
+        Largest centre distance of a match (pixels).
+
+    Returns
+    -------
+    ndarray of shape (P, 2), int
+        Index pairs (i_detected, i_truth).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> match_circles(np.array([[0, 0, 5], [50, 50, 5]]), np.array([[51, 49, 5]]), 15).tolist()
+    [[1, 0]]
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    detected = np.asarray(detected, dtype=np.float64).reshape(-1, 3)
+    truth = np.asarray(truth, dtype=np.float64).reshape(-1, 3)
+    if len(detected) == 0 or len(truth) == 0:
+        return np.zeros((0, 2), int)
+    dist = np.hypot(detected[:, None, 0] - truth[None, :, 0], detected[:, None, 1] - truth[None, :, 1])
+    cost = np.where(dist <= tolerance_px, dist, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] <= tolerance_px
+    return np.stack([rows[ok], cols[ok]], axis=1)

@@ -5,10 +5,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.optimize import linear_sum_assignment
 
 from ipicl import Box
-from ipicl.detect import boxes_from_csv, boxes_from_labelme, detect
+from ipicl.detect import boxes_from_csv, boxes_from_labelme, detect, match_circles
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fj_ipi"
 
@@ -33,15 +32,6 @@ def synthetic_frame(seed, noise=3.0, pis=PIS, shape=(480, 640)):
     return img, np.array([p[:3] for p in pis])
 
 
-def match(det, gt, tol):
-    """One-to-one matches (i_det, i_gt) of (K, 3) and (L, 3) arrays of x, y, r within tol."""
-    if len(det) == 0 or len(gt) == 0:
-        return np.zeros((0, 2), int)
-    dist = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
-    cost = np.where(dist <= tol, dist, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    ok = cost[rows, cols] <= tol
-    return np.stack([rows[ok], cols[ok]], axis=1)
 
 
 def as_array(boxes):
@@ -57,7 +47,7 @@ def synthetic(request):
 def test_every_synthetic_pi_found_accurately(synthetic):
     img, gt, boxes = synthetic
     det = as_array(boxes)
-    pairs = match(det, gt, tol=10.0)
+    pairs = match_circles(det, gt, 10.0)
     assert sorted(pairs[:, 1]) == list(range(len(gt))), "some PI was not found"
     centre_err = np.hypot(*(det[pairs[:, 0], :2] - gt[pairs[:, 1], :2]).T)
     d_err = np.abs(det[pairs[:, 0], 2] - gt[pairs[:, 1], 2]) / gt[pairs[:, 1], 2]
@@ -80,7 +70,7 @@ def test_true_pis_outscore_extra_boxes(synthetic):
     img, gt, boxes = synthetic
     det = as_array(boxes)
     scores = np.array([b.score for b in boxes])
-    pairs = match(det, gt, tol=10.0)
+    pairs = match_circles(det, gt, 10.0)
     extra = np.setdiff1d(np.arange(len(det)), pairs[:, 0])
     assert scores[pairs[:, 0]].min() > 0.5
     if extra.size:
@@ -113,9 +103,9 @@ def test_truncated_pi_dropped_unless_tolerated():
     pis = [(20.0, 120.0, 30.0, 100, 7.0, 0.0), (200.0, 120.0, 30.0, 100, 7.0, 0.0)]
     img, gt = synthetic_frame(4, noise=1.0, pis=pis, shape=(240, 320))
     kept = as_array(detect(img))
-    assert len(match(kept, gt[1:], 5.0)) == 1 and len(match(kept, gt[:1], 5.0)) == 0
+    assert len(match_circles(kept, gt[1:], 5.0)) == 1 and len(match_circles(kept, gt[:1], 5.0)) == 0
     both = as_array(detect(img, edge_tolerance=1.0))
-    assert len(match(both, gt, 5.0)) == 2
+    assert len(match_circles(both, gt, 5.0)) == 2
 
 
 def test_radius_range_from_system():
@@ -128,7 +118,7 @@ def test_radius_range_from_system():
 
     img, gt = synthetic_frame(0)
     det = as_array(detect(img, System()))
-    pairs = match(det, gt, 10.0)
+    pairs = match_circles(det, gt, 10.0)
     assert len(pairs) == len(gt)
     with pytest.raises(ValueError, match="d_pi"):
         detect(img, object(), z_range_m=(1e-3, 2e-3))
@@ -215,7 +205,7 @@ def test_real_frames_f1():
     for png in sorted(DATA.glob("*.png")):
         gt = as_array(boxes_from_csv(png.with_suffix(".csv")))
         det = as_array(detect(iio.imread(png)))
-        tp += len(match(det, gt, 15.0))
+        tp += len(match_circles(det, gt, 15.0))
         n_det += len(det)
         n_gt += len(gt)
     precision, recall = tp / n_det, tp / n_gt
