@@ -384,8 +384,12 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
         ``"incoherent_intensity"`` ``sum |field|^2``; ``"incoherent_modulus"`` ``sum |field|``
         (paper eq. 27 and 31: glare-point images added after taking the modulus, no fringes).
     precision : {"single", "double"}
-        Accumulation precision on OpenCL (the 1-D factors are always evaluated in float64).
-        The numpy reference path is float64 whatever this says.
+        Accumulation precision on OpenCL (the 1-D factors' arguments are always formed in
+        float64). Single precision holds 1e-4 relative L2 against float64 (measured ~1e-6)
+        except where coherent fields cancel: at a residual fraction eps of the incoherent sum its
+        relative error is ~6e-7 / eps (absolute error <= 1e-7 of the incoherent sum); use
+        "double" for such scenes (docs/accuracy.md). The numpy reference path is float64
+        whatever this says.
     queue : pyopencl.CommandQueue, optional
         Device to run on; see :func:`ipicl._cl.get_queue` for the default.
     window : (row0, col0, rows, cols), optional
