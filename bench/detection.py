@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ipicl.detect import boxes_from_csv, detect, match_circles
+from _host import cpu_name as _cpu_name
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "fj_ipi"
@@ -147,15 +148,6 @@ def main(argv=None):
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
 
-
-def _cpu_name():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 if __name__ == "__main__":

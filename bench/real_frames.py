@@ -43,6 +43,7 @@ from ipicl.pipeline import run_frames
 from ipicl.plots import model_image, write_png
 from ipicl.scattering.geometric import fringe_separation
 from ipicl.systemfile import load_system
+from _host import cpu_name
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fj_ipi"
@@ -62,15 +63,6 @@ def cpu_seconds():
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
-
-def cpu_name():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def disc_mask(shape, box, window=None):
@@ -305,9 +297,9 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
         f"{platform.python_version()}, numpy {np.__version__}",
         f"- Command: `PYTHONPATH=. python bench/real_frames.py{' --quick' if args.quick else ''}` (from the "
         "repository root)",
-        f"- System: `ipicl/data/systems/fj_ipi.toml` (wavelength, pixel pitch, aperture and sensor distance "
+        "- System: `ipicl/data/systems/fj_ipi.toml` (wavelength, pixel pitch, aperture and sensor distance "
         "are ASSUMED: absolute d and z are not measurements; frequencies are)",
-        f"- Detection: `detect(image)`, default settings. Fits: `ipicl.pipeline.run_frames` with "
+        "- Detection: `detect(image)`, default settings. Fits: `ipicl.pipeline.run_frames` with "
         f"{args.workers} local processes, box uncertainty {U_PX:g} px, sweeps={sweeps}, "
         f"{', '.join(f'{k}={v}' for k, v in settings.items())}, other settings default (polish on, "
         "d range 20-300 um, numpy float64 forward model).",

@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from _host import cpu_name
 from ipicl.scattering import (clear_cache, debye_S1S2, debye_tail_S1S2, emitter_table, glare_points,
                               mie_S1S2, trace_rays)
 
@@ -30,15 +31,6 @@ SYSTEMS = {
                                                     polarisation="perpendicular"),
 }
 
-
-def cpu_name():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def best_of(fn, repeats):

@@ -345,16 +345,15 @@ def cmd_fit(args):
     for name in ("min_radius_px", "max_radius_px", "threshold"):
         if getattr(args, name) is not None:
             detection[name] = getattr(args, name)
-    progress = None
-    if not args.quiet:
-        bar = _Progress(0)
+    bar = _Progress(0)
 
-        def progress(done, total, rec):
-            bar.total = total
-            if total > 1:
-                bar.update(
-                    done, f"{rec['frame']}: " + (f"{rec['n_particles']} particles" if rec["status"] == "done"
-                                                  else "FAILED"))
+    def show_progress(done, total, rec):
+        bar.total = total
+        if total > 1:
+            bar.update(done, f"{rec['frame']}: " + (f"{rec['n_particles']} particles" if rec["status"] == "done"
+                                                     else "FAILED"))
+
+    progress = None if args.quiet else show_progress
     out = Path(args.out)
     run = run_frames(args.frames, system, boxes=args.boxes, workers=args.workers, scheduler=args.scheduler,
                      out=out, resume=args.resume, box_uncertainty_px=args.box_uncertainty_px, sweeps=args.sweeps,

@@ -1,0 +1,15 @@
+"""What the benchmark tables say about the machine they ran on."""
+
+import platform
+from pathlib import Path
+
+
+def cpu_name():
+    """The CPU model from /proc/cpuinfo, else what platform reports."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
