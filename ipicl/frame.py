@@ -20,7 +20,7 @@ import numpy as np
 
 from .fit import FitSettings, ParticleFit, _Problem, _check_image, _solve, snippet_window
 from .render import footprints, render
-from .scene import Particles
+from .scene import Emitters, Particles
 
 __all__ = ["fit_frame", "FrameFit", "overlap_clusters"]
 
@@ -76,16 +76,22 @@ class _Background:
 
 
 def _background(system, shape, window, others, st):
-    """Cached images of ``others`` on ``window``; None when no footprint reaches the window."""
-    col, row, rc, rr = footprints(system, others.emitters(system), shape)
+    """Cached images of ``others`` on ``window``; None when no footprint reaches the window.
+
+    The glare points are computed once and only the emitters whose footprint reaches the window
+    are rendered (twice: field and no-interference image).
+    """
+    em = others.emitters(system)
+    col, row, rc, rr = footprints(system, em, shape)
     r0, c0, nr, nc = window
     reach = (col + rc >= c0) & (col - rc <= c0 + nc - 1) & (row + rr >= r0) & (row - rr <= r0 + nr - 1)
     if not reach.any():
         return None
+    em = Emitters(em.x[reach], em.y[reach], em.z[reach], em.amplitude[reach], em.group[reach])
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
-    return _Background(render(system, others, shape, mode="field", **kw),
-                       render(system, others, shape, mode=mode, **kw))
+    return _Background(render(system, em, shape, mode="field", **kw),
+                       render(system, em, shape, mode=mode, **kw))
 
 
 @dataclass
