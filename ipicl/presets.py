@@ -9,6 +9,9 @@ from .optics import Layer, OpticalSystem
 
 __all__ = ["bubble_tank", "single_lens"]
 
+# the paper's camera and laser, shared by both set-ups: 532 nm, 105 mm lens at f/4, 6.45 um pixels
+_PAPER_CAMERA = dict(wavelength=532e-9, focal_length=0.105, aperture_diameter=0.105 / 4, pixel_pitch=6.45e-6)
+
 
 def bubble_tank(**overrides):
     """The bubble experiment of the paper (Sax et al.), self-consistent.
@@ -36,11 +39,8 @@ def bubble_tank(**overrides):
     117.9
     """
     params = dict(
-        wavelength=532e-9,
-        focal_length=0.105,
-        aperture_diameter=0.105 / 4,
+        _PAPER_CAMERA,
         sensor_distance=0.2118,
-        pixel_pitch=6.45e-6,
         sensor_shape=(1040, 1392),
         n_medium=1.333,
         layers=(Layer(0.004, 1.5, "glass"), Layer(0.1171, 1.0, "air")),
@@ -68,11 +68,8 @@ def single_lens(**overrides):
     221.05
     """
     params = dict(
-        wavelength=532e-9,
-        focal_length=0.105,
-        aperture_diameter=0.105 / 4,
+        _PAPER_CAMERA,
         sensor_distance=0.200,
-        pixel_pitch=6.45e-6,
         sensor_shape=(1024, 1280),
         n_medium=1.0,
         layers=(),
