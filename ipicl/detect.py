@@ -22,6 +22,10 @@ boundary across which the intensity drops from inside to outside.
    the filling and smoothing scaled to it.
 5. Local maxima over centre (with a minimum separation) and radius, sub-pixel refinement by
    quadratic interpolation, and removal of PIs cut by the frame edge.
+6. *Explain and re-search*: the rims of the PIs found are cut out of the edge field and the
+   frame is scored again with a lower threshold; a new circle must also be brighter just
+   inside its rim than just outside in most directions (intensities of overlapping PIs add, so
+   this holds under a neighbour too, while noise makes it hold in half of them).
 """
 
 import csv
@@ -46,6 +50,13 @@ DEFAULT_SIZE_SPREAD = 0.25
 DEFAULT_MIN_SEPARATION = 0.25
 DEFAULT_EDGE_TOLERANCE = 0.1
 DEFAULT_FALSE_RATE = 0.3
+DEFAULT_RESEARCH = 0.8
+# Half width (pixels, plus the smoothing sigma) of the band around an accepted rim whose
+# edges that rim explains.
+_RIM_HALF_WIDTH_PX = 1.5
+# Share of angular sectors in which a second-pass circle must be brighter just inside its rim
+# than just outside (noise gives one half on average).
+_STEP_FRACTION = 0.8
 # Relative step between tried radii in the first (size-finding) pass.
 _COARSE_STEP = 0.06
 # Number of strongest circles whose radii set the frame's dominant PI size.
@@ -162,13 +173,12 @@ def _disk(radius):
 
 
 class _CircleScorer:
-    """Mean inward edge component over circles of given radii, for every centre, via FFT."""
+    """Mean inward component of an edge field over circles of given radii, for every centre."""
 
-    def __init__(self, img, fill_px, sigma, floor, pad):
+    def __init__(self, vx, vy, pad, norm=1.0):
         self.pad = pad
-        padded = np.pad(img, pad, mode="edge")
-        vx, vy = _edge_field(padded, fill_px, sigma, floor)
-        m, n = padded.shape
+        self.norm = norm
+        m, n = vx.shape
         self.shape = (m, n)
         ky = sp_fft.fftfreq(m).astype(np.float32)[:, None]
         kx = sp_fft.rfftfreq(n).astype(np.float32)[None, :]
@@ -180,13 +190,15 @@ class _CircleScorer:
                      / self.k).astype(np.complex64)
         self.proj[0, 0] = 0.0
         self.blur = np.exp(-2.0 * np.pi ** 2 * _RING_WIDTH_PX ** 2 * self.k ** 2)
-        self.norm = 1.0
 
     def __call__(self, radius):
         filt = (special.j1(2.0 * np.pi * radius * self.k) * self.blur).astype(np.float32)
         out = sp_fft.irfft2(filt * self.proj, s=self.shape, workers=-1)
         p = self.pad
         return (out[p:self.shape[0] - p, p:self.shape[1] - p] / self.norm).astype(np.float32)
+
+    def volume(self, radii):
+        return np.stack([self(r) for r in radii])
 
 
 def _calibration(radius, fill_px, sigma):
@@ -195,8 +207,8 @@ def _calibration(radius, fill_px, sigma):
     yy, xx = np.indices((size, size))
     c = (size - 1) / 2.0
     disc = (((yy - c) ** 2 + (xx - c) ** 2) <= radius ** 2).astype(np.float32)
-    scorer = _CircleScorer(disc, fill_px, sigma, floor=1e-3, pad=4)
-    return float(scorer(radius)[int(c), int(c)])
+    vx, vy = _edge_field(np.pad(disc, 4, mode="edge"), fill_px, sigma, 1e-3)
+    return float(_CircleScorer(vx, vy, 4)(radius)[int(c), int(c)])
 
 
 def _scales(radius):
@@ -206,13 +218,18 @@ def _scales(radius):
     return int(round(radius / 7.5)), max(1.0, radius / 15.0)
 
 
-def _score_volume(img, radii, floor):
-    """Scores of shape (len(radii), M, N), with scales set by the median radius."""
+def _field(img, radii, floor):
+    """Padded edge field (vx, vy), the padding and the scorer for radii around median(radii)."""
     fill_px, sigma = _scales(float(np.median(radii)))
     pad = int(max(radii) + 4 * sigma + 2)
-    scorer = _CircleScorer(img, fill_px, sigma, floor, pad)
-    scorer.norm = _calibration(float(np.median(radii)), fill_px, sigma)
-    return np.stack([scorer(r) for r in radii])
+    vx, vy = _edge_field(np.pad(img, pad, mode="edge"), fill_px, sigma, floor)
+    return vx, vy, pad, _calibration(float(np.median(radii)), fill_px, sigma)
+
+
+def _score_volume(img, radii, floor):
+    """Scores of shape (len(radii), M, N), with scales set by the median radius."""
+    vx, vy, pad, norm = _field(img, radii, floor)
+    return _CircleScorer(vx, vy, pad, norm).volume(radii)
 
 
 def _dominant_radius(img, lo, hi, threshold, floor):
@@ -289,7 +306,7 @@ def _parabola_offset(fm, f0, fp):
 def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
            threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
            min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE,
-           false_rate=DEFAULT_FALSE_RATE):
+           false_rate=DEFAULT_FALSE_RATE, research=DEFAULT_RESEARCH):
     """Find the particle images (PIs) in one camera frame.
 
     Parameters
@@ -326,11 +343,19 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         as often as inward ones, and PIs never); the score threshold is raised, above
         ``threshold``, until the estimate is at most this share. Default 0.3; ``None`` keeps
         ``threshold`` alone.
+    research : float or None, optional
+        Second pass: the rims of the PIs found are removed from the edge field and the frame
+        is searched again down to a score of ``research * threshold``; a circle found then is
+        kept only if, in at least 80 % of the angular sectors around it, the frame is brighter
+        just inside its rim than just outside. Default 0.8; ``None`` skips the second pass.
+        In [0.1, 1].
 
     Returns
     -------
     list of Box
-        One box per PI, strongest first; ``score`` is the circle score clipped to [0, 1].
+        One box per PI: those of the first pass, strongest first, then those of the second;
+        ``score`` is the circle score clipped to [0, 1] (in the second pass, of the field
+        without the first-pass rims).
 
     Raises
     ------
@@ -357,6 +382,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         size_spread = _check_fraction("size_spread", size_spread, 0.05, 10.0)
     if false_rate is not None:
         false_rate = _check_fraction("false_rate", false_rate, 0.01, 1.0)
+    if research is not None:
+        research = _check_fraction("research", research, 0.1, 1.0)
 
     q = _quantisation_step(img)
     span = float(np.ptp(img))
@@ -381,26 +408,81 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         lo, hi = max(lo, r0 / (1 + size_spread)), min(hi, r0 * (1 + size_spread))
     # Radius steps of at most one pixel: finer than the ring width, so no circle falls between.
     radii = np.linspace(lo, hi, max(3, int(math.ceil(hi - lo)) + 1))
-    vol = _score_volume(img, radii, floor(_scales(float(np.median(radii)))[1]))
+    r_ref = float(np.median(radii))
+    vx, vy, pad, norm = _field(img, radii, floor(_scales(r_ref)[1]))
+    vol = _CircleScorer(vx, vy, pad, norm).volume(radii)
+    min_dist = max(1, int(round(min_separation * r_ref)))
+    boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, threshold), min_dist,
+                    threshold, false_rate, edge_tolerance, [])
+    if research is not None and boxes:
+        # Explain and re-search: the rims of the PIs found so far account for the strongest
+        # edges; without them, circles made of their arcs vanish, and a dim PI beside or under
+        # them is left with its own rim only. The lower threshold lets in noise circles as
+        # well, which the intensity step across the rim (wider than the edge field's thin
+        # ridge) sorts out, in place of the mirror test, which is pessimistic at that level.
+        _explain(vx, vy, boxes, pad, _RIM_HALF_WIDTH_PX + _scales(r_ref)[1])
+        vol = _CircleScorer(vx, vy, pad, norm).volume(radii)
+        low = research * threshold
+        n_first = len(boxes)
+        boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, low), min_dist, low,
+                        None, edge_tolerance, boxes)
+        smooth = ndi.gaussian_filter(img, 1.0)
+        boxes = boxes[:n_first] + [b for b in boxes[n_first:]
+                                   if _step_fraction(smooth, b) >= _STEP_FRACTION]
+    return boxes
+
+
+def _step_fraction(img, box, sectors=32):
+    """Share of angular sectors where the band just inside the rim outshines the one outside.
+
+    Intensities of overlapping PIs add, so a PI is brighter just inside its rim than just
+    outside all the way round, also where a neighbour covers it; noise and clutter make either
+    side the brighter one about equally often. The bands (0.7-0.95 and 1.05-1.3 radii) skip
+    the blurred rim itself and average over several pixels, which the thin edge field cannot.
+    """
+    r = 0.5 * box.d_px
+    theta = np.linspace(0.0, 2.0 * np.pi, 3 * sectors, endpoint=False)
+
+    def band(lo, hi):
+        rr = r * np.linspace(lo, hi, 6)[:, None]
+        v = ndi.map_coordinates(img, [box.y_px + rr * np.sin(theta), box.x_px + rr * np.cos(theta)],
+                                order=1, mode="nearest")
+        return v.reshape(6, sectors, 3).mean(axis=(0, 2))
+    return float(np.mean(band(0.7, 0.95) > band(1.05, 1.3)))
+
+
+def _explain(vx, vy, boxes, pad, half_width):
+    """Zero the edge field (in place) within ``half_width`` pixels of each box's rim."""
+    m, n = vx.shape
+    for b in boxes:
+        cx, cy, r = b.x_px + pad, b.y_px + pad, 0.5 * b.d_px
+        r0, r1 = max(int(cy - r - half_width), 0), min(int(cy + r + half_width) + 2, m)
+        c0, c1 = max(int(cx - r - half_width), 0), min(int(cx + r + half_width) + 2, n)
+        yy, xx = np.ogrid[r0:r1, c0:c1]
+        ring = np.abs(np.hypot(yy - cy, xx - cx) - r) <= half_width
+        vx[r0:r1, c0:c1][ring] = 0.0
+        vy[r0:r1, c0:c1][ring] = 0.0
+
+
+def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, boxes):
+    """``boxes`` extended by the peaks that pass the mirror test, refined to sub-pixel."""
     idx = vol.argmax(axis=0)
     best = np.take_along_axis(vol, idx[None], axis=0)[0]
-    r_ref = float(np.median(radii))
-    min_dist = max(1, int(round(min_separation * r_ref)))
-    peaks = _peaks(best, min_dist, threshold)
     if false_rate is not None and len(peaks):
         # Mirror test: noise and clutter give circles with outward edges as often as inward
         # ones, PIs only inward ones. The count of outward circles above a score estimates
         # the false detections above it; raise the threshold until they are a small share.
-        mirror = _peaks(-vol.min(axis=0), min_dist, threshold)
-        neg = np.sort(-vol.min(axis=0)[mirror[:, 0], mirror[:, 1]])
+        outward = -vol.min(axis=0)
+        mirror = _peaks(outward, min_dist, threshold)
+        neg = np.sort(outward[mirror[:, 0], mirror[:, 1]])
         pos = best[peaks[:, 0], peaks[:, 1]]
         n_pos = np.arange(1, len(pos) + 1)
         n_neg = len(neg) - np.searchsorted(neg, pos, side="left")
         ok = n_neg <= false_rate * n_pos
         peaks = peaks[:np.nonzero(ok)[0].max() + 1] if ok.any() else peaks[:0]
 
-    m, n = img.shape
-    boxes = []
+    m, n = best.shape
+    boxes = list(boxes)
     for row, col in peaks:
         k = idx[row, col]
         r = radii[k]
@@ -419,6 +501,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         if any(math.hypot(x - b.x_px, y - b.y_px) + r <= 0.5 * b.d_px * 1.05 for b in boxes):
             # A circle inside a stronger PI's disc is that PI's texture or an internally
             # tangent circle sharing an arc of its rim, not a PI of its own.
+            continue
+        if any(math.hypot(x - b.x_px, y - b.y_px) < min_dist for b in boxes):
             continue
         boxes.append(Box(x, y, 2.0 * r, score=float(np.clip(best[row, col], 0.0, 1.0))))
     return boxes
