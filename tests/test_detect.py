@@ -88,6 +88,21 @@ def test_fringes_do_not_split_a_large_bright_pi():
     assert abs(b.d_px - 120.0) / 120.0 < 0.05
 
 
+def test_second_pass_finds_dim_pi_under_bright_one():
+    # A PI of mean level 2 over noise sigma 3, its disc half covered by a PI 37 times brighter:
+    # the first pass alone misses it; with that PI's rim removed, the second pass finds it.
+    dim = (280.0, 215.0, 27.0, 4, 7.5, 0.25)
+    pis = PIS + [(250.0, 200.0, 27.5, 150, 6.5, 0.1), dim]
+    with_pass = without_pass = 0
+    for seed in range(5):
+        img, gt = synthetic_frame(seed, pis=pis)
+        boxes = detect(img)
+        with_pass += len(match_circles(as_array(boxes), gt[-1:], 5.0))
+        without_pass += len(match_circles(as_array(detect(img, research=None)), gt[-1:], 5.0))
+        assert len(match_circles(as_array(boxes), gt, 10.0)) >= len(gt) - 1
+    assert with_pass >= 3 and without_pass <= 1, (with_pass, without_pass)
+
+
 def test_uint8_and_float_give_same_boxes():
     img, gt = synthetic_frame(2)
     u8 = np.clip(np.round(img), 0, 255).astype(np.uint8)
@@ -135,6 +150,7 @@ def test_radius_range_from_system():
     (np.zeros((32, 32)), {"size_spread": 0.0}, "size_spread"),
     (np.zeros((32, 32)), {"false_rate": 0.0}, "false_rate"),
     (np.zeros((32, 32)), {"edge_tolerance": -1}, "edge_tolerance"),
+    (np.zeros((32, 32)), {"research": 0.0}, "research"),
     (np.array([["a"] * 10] * 10), {}, "dtype"),
 ])
 def test_bad_input_raises(bad, kwargs, name):
@@ -191,9 +207,10 @@ def test_labelme_malformed(tmp_path, doc, message):
         boxes_from_labelme(p)
 
 
-# Overall F1 measured on the six fj_ipi frames with the default settings is 0.831
-# (bench/results/detection.md); the test allows a small margin below it.
-REAL_F1_MIN = 0.815
+# Overall F1 measured on the six fj_ipi frames with the default settings is 0.839
+# (bench/results/detection.md; 0.831 without the second pass); the test allows a small margin
+# below it.
+REAL_F1_MIN = 0.825
 
 
 def test_real_frames_f1():
