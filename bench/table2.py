@@ -1,18 +1,28 @@
 """Paper table 2 protocol: dense frames of 20 particles, FFT+BB against the frame inverse problem.
 
-Usage: python bench/table2.py [--frames 10] [--workers 2] [--noise-var 0.1]
+Usage: python bench/table2.py [--frames 10] [--workers 2] [--noise-var 0.1] [--shape 560 560]
+[--settings '{"polish": false}'] [--out-dir bench/results]
 
 Frames from ``ipicl.synth.dense_frame`` (bubble preset, 20 particles, d in [20, 300] um, z in
 [1, 8] mm, source density about 0.27, noise of ``synth.add_noise``). Boxes: ground truth plus
 errors uniform in +-1 px (centre and diameter), the same draws times 5 for +-5 px; FFT+BB uses the
 +-1 px boxes. Reported: median |error| of x, y, z, d, d outliers (> 10 um), improvement factors,
 wall time per frame (one core per worker), and the error against cumulative IoA (fig. 18).
+``--settings`` (JSON) goes to ``ipicl.fit_frame`` as keyword arguments.
+
+Writes table2.md and table2_particles.csv (one row per particle, lengths in metres: frame seed,
+truth, cumulative IoA, FFT+BB d, both InvP estimates with their status, the frame's source
+density, and the frame shape and noise variance, so that ``bench/table2_plots.py`` can re-render
+any frame with :func:`make_frame`).
 """
 
 import argparse
+import csv
 import datetime
+import json
 import os
 import platform
+import shlex
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -30,36 +40,72 @@ PAPER = {"FFT+BB (+-1 px)": "(6.45, 6.45), 81.4, 34.4, 25 outliers",
 SHAPE = (560, 560)
 
 
+def make_frame(system, n, shape, seed, noise_var):
+    """The benchmark's frame for ``seed``; the plots re-render frames with this very call."""
+    from ipicl import synth
+
+    return synth.dense_frame(system, n=n, shape=shape, seed=seed, noise_var=noise_var)
+
+
+def box_errors(seed, n):
+    """Uniform +-1 px draws (centre col, centre row, diameter) per particle, scaled per protocol."""
+    return np.random.default_rng(seed + 1).uniform(-1, 1, (n, 3))
+
+
+def truth_boxes(system, truth, shape, err, scale):
+    """Ground-truth boxes moved by ``scale * err`` pixels."""
+    import ipicl
+
+    col, row = system.to_pixels(truth.x, truth.y, truth.z, shape)
+    d_px = system.d_pi(truth.z) / system.pixel_pitch
+    return [ipicl.Box(c + scale * e[0], r + scale * e[1], d + scale * e[2]) for c, r, d, e in zip(col, row, d_px, err)]
+
+
 def run_frame(args):
-    seed, noise_var, n = args
+    seed, noise_var, n, shape, settings = args
     import ipicl
     from ipicl import presets, synth
 
     system = presets.bubble_tank()
-    img, truth = synth.dense_frame(system, n=n, shape=SHAPE, seed=seed, noise_var=noise_var)
-    rng = np.random.default_rng(seed + 1)
-    err = rng.uniform(-1, 1, (n, 3))
-    col, row = system.to_pixels(truth.x, truth.y, truth.z, SHAPE)
-    d_px = system.d_pi(truth.z) / system.pixel_pitch
-    out = dict(truth=np.c_[truth.x, truth.y, truth.z, truth.d], ioa=synth.cumulative_ioa(system, truth, SHAPE),
-               density=synth.source_density(system, truth, SHAPE))
-    boxes1 = [ipicl.Box(c + e[0], r + e[1], d + e[2]) for c, r, d, e in zip(col, row, d_px, err)]
+    img, truth = make_frame(system, n, shape, seed, noise_var)
+    err = box_errors(seed, n)
+    out = dict(truth=np.c_[truth.x, truth.y, truth.z, truth.d], ioa=synth.cumulative_ioa(system, truth, shape),
+               density=synth.source_density(system, truth, shape), status={})
     fft = []
-    for b in boxes1:
+    for b in truth_boxes(system, truth, shape, err, 1):
         try:
             res = ipicl.baseline.fft_bb(img, system, b)
-            x, y = system.from_pixels(b.x_px, b.y_px, res.z, SHAPE)
+            x, y = system.from_pixels(b.x_px, b.y_px, res.z, shape)
             fft.append((float(x), float(y), res.z, res.d))
         except ValueError:
             fft.append((np.nan,) * 4)
     out["FFT+BB (+-1 px)"] = (np.array(fft), 0.0)
     for label, scale in (("InvP (+-1 px)", 1), ("InvP (+-5 px)", 5)):
-        boxes = [ipicl.Box(c + scale * e[0], r + scale * e[1], d + scale * e[2]) for c, r, d, e in zip(col, row, d_px, err)]
+        boxes = truth_boxes(system, truth, shape, err, scale)
         t0 = time.perf_counter()
-        res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=float(scale))
+        res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=float(scale), **settings)
         P = res.particles
         out[label] = (np.c_[P.x, P.y, P.z, P.d], time.perf_counter() - t0)
+        out["status"][label] = list(res.status)
     return out
+
+
+def write_particles(path, jobs, frames):
+    """One CSV row per particle (metres); the frame columns repeat so the file stands alone."""
+    cols = ["seed", "particle", "x", "y", "z", "d", "ioa", "fft_d"]
+    for tag in ("inv1", "inv5"):
+        cols += [f"{tag}_{k}" for k in ("x", "y", "z", "d", "status")]
+    cols += ["density", "rows", "cols", "noise_var"]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for (seed, noise_var, _, shape, _), f in zip(jobs, frames):
+            for i, t in enumerate(f["truth"]):
+                row = [seed, i, *(f"{v:.9g}" for v in t), f"{f['ioa'][i]:.6g}", f"{f['FFT+BB (+-1 px)'][0][i, 3]:.9g}"]
+                for label in ("InvP (+-1 px)", "InvP (+-5 px)"):
+                    row += [f"{v:.9g}" for v in f[label][0][i]] + [f["status"][label][i]]
+                row += [f"{f['density']:.6g}", shape[0], shape[1], noise_var]
+                w.writerow(row)
 
 
 def main():
@@ -69,10 +115,13 @@ def main():
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--noise-var", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=700)
+    parser.add_argument("--shape", type=int, nargs=2, default=SHAPE, metavar=("ROWS", "COLS"))
+    parser.add_argument("--settings", type=json.loads, default={}, help="JSON object of ipicl.fit_frame keywords")
     parser.add_argument("--out-dir", default=str(ROOT / "bench" / "results"))
     args = parser.parse_args()
+    shape = tuple(args.shape)
     t0 = time.perf_counter()
-    jobs = [(args.seed + 10 * i, args.noise_var, args.particles) for i in range(args.frames)]
+    jobs = [(args.seed + 10 * i, args.noise_var, args.particles, shape, args.settings) for i in range(args.frames)]
     with ProcessPoolExecutor(args.workers) as ex:
         frames = list(ex.map(run_frame, jobs))
     elapsed = time.perf_counter() - t0
@@ -83,11 +132,13 @@ def main():
         "# Table 2 protocol: dense frames (bubble preset)",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/table2.py {' '.join(sys.argv[1:])}`".rstrip(),
+        # shlex: the recorded command must re-run as is, JSON settings included
+        f"- command: `python bench/table2.py {shlex.join(sys.argv[1:])}`".rstrip(),
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
         f"total {elapsed / 60:.1f} min",
-        f"- {args.frames} frames x {args.particles} particles, {SHAPE[1]} x {SHAPE[0]} px, source density "
+        f"- {args.frames} frames x {args.particles} particles, {shape[1]} x {shape[0]} px, source density "
         f"{np.mean([f['density'] for f in frames]):.2f} (mean), noise variance {args.noise_var}",
+        f"- fit_frame settings: `{json.dumps(args.settings)}`",
         "",
         "| method | x (um) | y (um) | z (um) | d (um) | d outliers | s / frame | paper |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
@@ -116,6 +167,7 @@ def main():
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table2.md").write_text("\n".join(lines) + "\n")
+    write_particles(out / "table2_particles.csv", jobs, frames)
     print("\n".join(lines))
 
 
