@@ -10,12 +10,21 @@ Starting from a detection box:
 3. stage 1: bounded local search of (x, y, z, d) on ``P_pos`` (no-interference image, eq. 27);
 4. stage 2: bounded local search of (z, d) on ``P_pos + P_dia`` with (x, y) fixed (the paper's
    last step);
-5. stage 3 (``polish=True``, beyond the paper): ``P_pos`` of the image *with* interference plus
-   ``P_dia``, on all four parameters. Its minimum is the exact parameters of a noise-free model
-   image, where ``P_pos`` of the fringe-free image is biased along the z-d valley of constant fringe
-   frequency; but it has local minima one fringe-phase period apart in d (0.36 um for the bubble
-   preset), so a scan over d at that resolution picks the branch before the local search;
-6. uncertainty: the standard deviation of the final stage restarted from perturbed starts.
+5. stage 3 (``polish=True``, beyond the paper): the image *with* interference on all four
+   parameters. Its minimum is the exact parameters of a noise-free model image, where ``P_pos`` of
+   the fringe-free image is biased along the z-d valley of constant fringe frequency; but it has
+   local minima one fringe-phase period apart in d (0.36 um for the bubble preset), so a scan over d
+   at that resolution picks the start. The default functional is the least-squares residual
+   (``mismatch.residual_mismatch``): for white pixel noise its minimum is the maximum-likelihood
+   estimate and its differences are likelihood ratios;
+6. fringe branches: along the valley, neighbouring branches (d +- k periods, z shifted with it)
+   fit almost equally well, and which one is right is decided only by the PI's size, i.e. by
+   noise-limited information. Each neighbour is fitted locally, weighted by its likelihood
+   relative to the best, and the result is the posterior mean over branches (``estimate="mean"``,
+   the least mean-square-error estimate) or the best branch (``estimate="map"``);
+7. uncertainty: the curvature (Fisher information) of the residual at the best fit, scaled by the
+   residual's own noise level, plus the spread over branches; or, for the SSIM polish and without
+   polish, the standard deviation of the final stage restarted from perturbed starts.
 
 Every parameter is scaled to [0, 1] between its bounds before it reaches nlopt, so one step and
 one tolerance fit all four. Snippets are rendered on the frame's own pixel grid (``window=``), so
@@ -63,8 +72,19 @@ class FitSettings:
         Half-width (um) of the fringe-branch scan in d before stage 3.
     polish_evals : int
         Evaluation budget of each stage-3 local search.
+    polish_functional : {"residual", "ssim"}
+        Stage-3 functional: least-squares residual (likelihood; default) or ``P_pos`` of the
+        interference image plus ``P_dia``.
+    branches : int
+        Neighbouring fringe branches fitted on each side of the best one (residual polish; the
+        walk goes on past them while the outermost is still the best). 0: none.
+    estimate : {"mean", "map"}
+        Residual polish: report the likelihood-weighted mean over the fitted branches, or the best
+        branch.
     ensemble : int
-        Perturbed restarts of the final stage for the uncertainty (0: none).
+        Perturbed restarts of the final stage. For the SSIM polish and without polish their spread
+        is the uncertainty; for the residual polish they are extra starts (the uncertainty comes
+        from the likelihood).
     pad : int
         Zero padding of the diameter functional's FFT.
     observable : {"intensity", "modulus"}
@@ -93,7 +113,10 @@ class FitSettings:
     polish: bool = True
     polish_scan_um: float = 1.5
     polish_evals: int = 80
-    ensemble: int = 1
+    polish_functional: str = "residual"
+    branches: int = 2
+    estimate: str = "map"
+    ensemble: int = 0
     pad: int = 2
     observable: str = "intensity"
     precision: str = "double"
@@ -113,6 +136,12 @@ class FitSettings:
             raise ValueError(f"observable must be 'intensity' or 'modulus', got {self.observable!r}")
         if self.box_reference not in ("particle", "brightest"):
             raise ValueError(f"box_reference must be 'particle' or 'brightest', got {self.box_reference!r}")
+        if self.polish_functional not in ("residual", "ssim"):
+            raise ValueError(f"polish_functional must be 'residual' or 'ssim', got {self.polish_functional!r}")
+        if self.estimate not in ("mean", "map"):
+            raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
+        if int(self.branches) != self.branches or not 0 <= self.branches <= 20:
+            raise ValueError(f"branches must be an integer in [0, 20], got {self.branches!r}")
         if self.global_search not in ("grid", "direct"):
             raise ValueError(f"global_search must be 'grid' or 'direct', got {self.global_search!r}")
         for name in ("direct_evals", "stage1_evals", "stage2_evals", "grid_steps", "grid_candidates",
@@ -138,10 +167,13 @@ class ParticleFit:
         small); ``"poor_fit"`` (SSIM below 0.3: wrong model or not a particle); ``"failed"``
         (the optimiser or the model failed; parameters are the initial guess).
     uncertainty : dict
-        Standard deviation of x, y, z, d (m) over perturbed restarts (nan when ``ensemble=0``).
+        Standard deviation of x, y, z, d (m): from the likelihood (residual polish: curvature at
+        the best fit plus the spread over fringe branches), else over perturbed restarts (nan
+        when ``ensemble=0``).
     mismatch : dict
         Final ``position`` (P_pos, no interference), ``diameter`` (P_dia), ``coherent`` (P_pos of
-        the image with interference) and ``total`` (P_pos + P_dia).
+        the image with interference), ``total`` (P_pos + P_dia) and ``residual`` (1 - R^2 of the
+        image with interference).
     evaluations : int
         Forward-model evaluations.
     seconds : float
@@ -253,6 +285,10 @@ class _Problem:
     def p_dia(self, p):
         return mismatch.diameter_mismatch(self._render(p, "intensity"), self.obs, self.st.pad, self.obs_spec)
 
+    def p_residual(self, p):
+        """Least-squares residual of the image with interference (``mismatch.residual_mismatch``)."""
+        return mismatch.residual_mismatch(self._render(p, "intensity"), self.obs)
+
     def p_coherent(self, p):
         """P_pos of the image with interference plus P_dia, from one render."""
         img = self._render(p, "intensity")
@@ -303,6 +339,11 @@ def _minimise(fun, x0, lower, upper, algorithm, maxeval, xtol, global_search=Fal
 
 
 def _global_diameter(prob, st, base=None):
+    """Diameters of the best minima of ``P_dia`` at a fixed position, best first.
+
+    The grid search returns its ``grid_candidates`` refined minima (distinct basins: an aliased
+    or overlapped PI can put the true one second), DIRECT-L its single best point.
+    """
     lo, hi = st.d_range
     base = np.array([prob.x0, prob.y0, prob.z0]) if base is None else np.asarray(base, float)
 
@@ -312,20 +353,19 @@ def _global_diameter(prob, st, base=None):
     if st.global_search == "direct":
         d, _ = _minimise(lambda v: f(v[0]), [0.5 * (lo + hi)], [lo], [hi], None, st.direct_evals, None,
                          global_search=True)
-        return float(d[0])
+        return [float(d[0])]
     ds = np.linspace(lo, hi, st.grid_steps)
     vals = np.array([f(d) for d in ds])
     interior = np.r_[True, vals[1:] < vals[:-1]] & np.r_[vals[:-1] <= vals[1:], True]
     minima = np.nonzero(interior)[0]
     minima = minima[np.argsort(vals[minima])][:st.grid_candidates]
     step = ds[1] - ds[0] if ds.size > 1 else hi - lo
-    best_d, best_f = ds[minima[0]], vals[minima[0]]
+    found = []
     for i in minima:
         a, b = max(lo, ds[i] - step), min(hi, ds[i] + step)
         d, fd = _minimise(lambda v: f(v[0]), [ds[i]], [a], [b], "bobyqa", 20, 1e-5)
-        if fd < best_f:
-            best_d, best_f = d[0], fd
-    return float(best_d)
+        found.append((min(fd, vals[i]), float(d[0]) if fd <= vals[i] else float(ds[i])))
+    return [d for _, d in sorted(found)]
 
 
 def _recentre_on_particle(prob, d):
@@ -399,6 +439,119 @@ def _polish(prob, st, p2):
     return best_p, best_f, width
 
 
+def _fisher_covariance(prob, p, f_min, period):
+    """Covariance (4, 4) of (x, y, z, d) from the residual's Gauss-Newton curvature at ``p``.
+
+    The model is ``a * I(p) + b``: gain and offset enter the Jacobian as two more columns, so
+    their correlation with the parameters is accounted for. The pixel variance is the residual's
+    own (model error on real frames inflates it, which is the conservative side).
+    """
+    base = prob._render(p, "intensity")
+    a, _ = mismatch.fit_gain_offset(base[None], prob.obs)
+    span = prob.upper - prob.lower
+    h = np.r_[1e-3 * span[:3], (period or 1e-6) / 20]
+    cols = []
+    for i in range(4):
+        dp = np.zeros(4)
+        dp[i] = h[i]
+        cols.append(a[0] * (prob._render(p + dp, "intensity") - prob._render(p - dp, "intensity")).ravel() / (2 * h[i]))
+    jac = np.column_stack(cols + [base.ravel(), np.ones(base.size)])
+    norm = np.linalg.norm(jac, axis=0)
+    norm[norm == 0] = 1
+    jn = jac / norm
+    free = prob.obs - prob.obs.mean()
+    sigma2 = f_min * float((free * free).sum()) / max(base.size - 6, 1)
+    cov = sigma2 * np.linalg.pinv(jn.T @ jn) / np.outer(norm, norm)
+    return cov[:4, :4]
+
+
+def _polish_residual(prob, st, p2, alternatives=()):
+    """Stage 3 on the likelihood: start scan, best branch, its neighbours, their weights.
+
+    ``alternatives`` are diameters of other basins of the global search, screened by a short fit
+    each. Returns (estimate, uncertainty dict, d width of a branch).
+    """
+    fun = prob.p_residual
+    lo_all, hi_all = prob.lower, prob.upper
+    periods = {}
+
+    def period_at(d):
+        # the period changes by parts in 1e3 over the search: one glare-point solve per basin
+        key = round(d / 10e-6)
+        if key not in periods:
+            periods[key] = _fringe_period(prob.system, d)
+        return periods[key]
+
+    def scan(p):
+        """Best start on a quarter-period grid in d around p (the fringe phase picks the branch)."""
+        per = period_at(p[3])
+        if not per or st.polish_scan_um == 0:
+            return p
+        half = st.polish_scan_um * 1e-6
+        ds = p[3] + np.arange(-half, half + 1e-15, per / 4)
+        ds = ds[(ds >= lo_all[3]) & (ds <= hi_all[3])]
+        if not ds.size:
+            return p
+        return np.r_[p[:3], ds[int(np.argmin([fun(np.r_[p[:3], d]) for d in ds]))]]
+
+    def local(p0, budget):
+        per = period_at(p0[3])
+        w = per / 3 if per else 0.5e-6
+        lo, hi = lo_all.copy(), hi_all.copy()
+        lo[3] = max(lo_all[3], p0[3] - w)
+        hi[3] = min(hi_all[3], p0[3] + w)
+        return _minimise(fun, np.clip(p0, lo, hi), lo, hi, st.local_algorithm, budget, st.xtol)
+
+    start = scan(p2)
+    if alternatives:
+        screened = [local(start, max(10, st.polish_evals // 3))]
+        screened += [local(scan(np.r_[p2[:3], d]), max(10, st.polish_evals // 3)) for d in alternatives]
+        start = min(screened, key=lambda r: r[1])[0]
+    period = period_at(start[3])
+    width = period / 3 if period else 0.5e-6
+    best_p, best_f = local(start, st.polish_evals)
+    if fun(p2) < best_f:
+        best_p, best_f = p2, fun(p2)
+    rng = np.random.default_rng(st.seed)
+    for _ in range(st.ensemble):
+        jitter = rng.uniform(-0.03, 0.03, 4) * (hi_all - lo_all)
+        jitter[3] = rng.uniform(-0.5, 0.5) * width
+        p, fp = local(np.clip(best_p + jitter, lo_all, hi_all), st.polish_evals // 2)
+        if fp < best_f:
+            best_p, best_f = p, fp
+    cands = [(best_p, best_f)]
+    if period and st.branches > 0:
+        budget = max(10, st.polish_evals // 2)
+        for sgn in (-1.0, 1.0):
+            prev, step = best_p, np.array([0, 0, 0, sgn * period])
+            for k in range(1, st.branches + 4):
+                guess = prev + step
+                if not lo_all[3] <= guess[3] <= hi_all[3]:
+                    break
+                p, fp = local(guess, budget)
+                cands.append((p, fp))
+                # the next branch continues along the valley the last step found (z moves with d)
+                step, prev = p - prev, p
+                if k >= st.branches and fp > min(f for _, f in cands):
+                    break
+    ps = np.array([c[0] for c in cands])
+    fs = np.array([c[1] for c in cands])
+    i_map = int(np.argmin(fs))
+    n_eff = max(prob.obs.size - 6, 1)
+    f_min = max(fs[i_map], 1e-300)
+    w = np.exp(-0.5 * n_eff * (fs - fs[i_map]) / f_min)
+    w /= w.sum()
+    mean = w @ ps
+    final = mean if st.estimate == "mean" else ps[i_map]
+    try:
+        within = np.diag(_fisher_covariance(prob, ps[i_map], f_min, period))
+    except np.linalg.LinAlgError:
+        within = np.full(4, np.nan)
+    between = w @ (ps - final) ** 2
+    spread = np.sqrt(np.abs(within) + between)
+    return final, dict(zip("xyzd", (float(v) for v in spread))), width
+
+
 def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     """Recover (x, y, z, d) of one bubble or droplet from its image and a detection box.
 
@@ -457,18 +610,18 @@ def _solve(prob, st, t0, start=None, refine_only=False):
             return _finish(prob, st, t0, initial, *_refine(prob, st, np.clip(np.asarray(start, float),
                                                                                prob.lower, prob.upper)))
         if start is None:
-            d_glob = _global_diameter(prob, st)
+            cands = _global_diameter(prob, st)
             if st.box_reference == "brightest":
-                _recentre_on_particle(prob, d_glob)
+                _recentre_on_particle(prob, cands[0])
                 initial["x"] = prob.x0
-            p0 = [prob.x0, prob.y0, prob.z0, d_glob]
+            p0 = np.array([prob.x0, prob.y0, prob.z0, cands[0]])
         else:
             p0 = np.clip(np.asarray(start, float), prob.lower, prob.upper)
             # the background may have changed since start was found: search d again there
-            d_new = _global_diameter(prob, st, base=p0[:3])
-            if prob.p_dia(np.r_[p0[:3], d_new]) < prob.p_dia(p0):
-                p0[3] = d_new
-            d_glob = p0[3]
+            found = [float(p0[3])] + _global_diameter(prob, st, base=p0[:3])
+            cands = sorted(found, key=lambda d: prob.p_dia(np.r_[p0[:3], d]))
+            p0[3] = cands[0]
+        d_glob = float(p0[3])
         initial["d"] = d_glob
         # keep d in the basin the global search found: P_pos barely sees d, and P_dia of an aliased
         # PI has neighbouring minima a local search would wander into
@@ -476,6 +629,16 @@ def _solve(prob, st, t0, start=None, refine_only=False):
         lo1, hi1 = prob.lower.copy(), prob.upper.copy()
         lo1[3], hi1[3] = max(lo1[3], d_glob - reach), min(hi1[3], d_glob + reach)
         p1, _ = _minimise(prob.p_pos, p0, lo1, hi1, st.local_algorithm, st.stage1_evals, st.xtol)
+        if st.polish and st.polish_functional == "residual":
+            # the likelihood refines z and d itself (stage 2 measured to change nothing) and
+            # decides between the global search's other basins, which P_dia ranks less reliably;
+            # d restarts from the global search's value moved along the valley of constant fringe
+            # frequency (d / |B_tot(z)|) to stage 1's z, which P_pos cannot improve on
+            scale = abs(float(prob.system.b_tot(p1[2])) / float(prob.system.b_tot(p0[2])))
+            ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
+            others = [d for d in ds[1:] if abs(d - ds[0]) > 1e-6]
+            final, unc = _refine(prob, st, np.r_[p1[:3], ds[0]], alternatives=others)
+            return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]
 
         def stage2(v):
@@ -512,8 +675,11 @@ def _failed(prob, st, t0, initial, exc):
                        time.perf_counter() - t0, initial, f"{type(exc).__name__}: {exc}")
 
 
-def _refine(prob, st, final):
-    """Stage 3 and its ensemble of perturbed restarts: (parameters, uncertainty)."""
+def _refine(prob, st, final, alternatives=()):
+    """Stage 3 (and, for the SSIM polish, its ensemble of perturbed restarts): (parameters, uncertainty)."""
+    if st.polish_functional == "residual":
+        final, unc, _ = _polish_residual(prob, st, final, alternatives)
+        return final, unc
     unc = dict(x=float("nan"), y=float("nan"), z=float("nan"), d=float("nan"))
     rng = np.random.default_rng(st.seed)
     final, f3, width = _polish(prob, st, final)
@@ -540,6 +706,7 @@ def _finish(prob, st, t0, initial, final, unc):
         p_pos = prob.p_pos(final)
         p_dia = prob.p_dia(final)
         p_coh = prob.p_coherent(final) - p_dia
+        p_res = prob.p_residual(final)
     except Exception as exc:
         return _failed(prob, st, t0, initial, exc)
     status, message = "ok", ""
@@ -555,5 +722,5 @@ def _finish(prob, st, t0, initial, final, unc):
     elif poor:
         status, message = "poor_fit", f"SSIM of the fitted image {-p_coh:.2f} < 0.05"
     return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
-                       dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia), prob.evals,
+                       dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia, residual=p_res), prob.evals,
                        time.perf_counter() - t0, initial, message)

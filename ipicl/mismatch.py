@@ -10,14 +10,19 @@ cross-correlation at zero lag of the 2-D Fourier magnitude spectra of the two me
 each zero-padded to ``pad`` times its size. The magnitude spectrum does not move when the
 fringes shift, so it measures fringe frequency (the diameter) and not fringe phase.
 
-Both functionals lie in [-1, 1] (lower is better) and take a batch of simulated snippets,
+Residual: ``P_res = |obs - a * sim - b|^2 / |obs - mean(obs)|^2`` with the same least-squares gain
+and offset, i.e. 1 - R^2 of the linear fit. For white Gaussian pixel noise it is the negative
+log-likelihood up to scale, so its minimum over (x, y, z, d) is the maximum-likelihood estimate and
+its differences between candidates are likelihood ratios (``ipicl.fit`` uses both).
+
+The SSIM and NCC functionals lie in [-1, 1] (lower is better) and take a batch of simulated snippets,
 shape (K, M, N), so a global search or finite differences evaluate many candidates at once.
 """
 
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset"]
+__all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch"]
 
 _K1, _K2, _WIN = 0.01, 0.03, 7
 
@@ -151,6 +156,44 @@ def position_mismatch(sim, obs):
         out = -ssim(a[:, None, None] * sim + b[:, None, None], obs, rng)
         out = np.atleast_1d(out)
     out = np.where(np.isfinite(out), out, 0.0)
+    return float(out[0]) if single else out
+
+
+def residual_mismatch(sim, obs):
+    """Least-squares residual of the gain/offset-fitted simulated snippet(s), relative to ``obs``.
+
+    Parameters
+    ----------
+    sim : ndarray of shape (M, N) or (K, M, N)
+        Simulated snippet(s), normally the image with interference.
+    obs : ndarray of shape (M, N)
+        Observed snippet.
+
+    Returns
+    -------
+    float or ndarray of shape (K,), in [0, 1]: ``1 - R^2``; 1 for a constant observed snippet.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> obs = np.random.default_rng(1).random((20, 20))
+    >>> round(float(residual_mismatch(3 * obs + 2, obs)), 12)
+    0.0
+    >>> float(residual_mismatch(np.ones((20, 20)), obs))
+    1.0
+    """
+    obs = _check_obs(obs)
+    sim, single = _as_batch(sim, obs.shape)
+    if not np.all(np.isfinite(sim)):
+        raise ValueError("sim must be finite (no NaN or inf pixels)")
+    a, b = fit_gain_offset(sim, obs)
+    free = obs - obs.mean()
+    total = float((free * free).sum())
+    if total == 0:
+        out = np.ones(sim.shape[0])
+    else:
+        r = obs[None] - a[:, None, None] * sim - b[:, None, None]
+        out = (r * r).sum(axis=(1, 2)) / total
     return float(out[0]) if single else out
 
 

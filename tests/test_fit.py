@@ -65,6 +65,10 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(box_uncertainty_px=-1.0), "box_uncertainty_px"),
     (dict(local_algorithm="lbfgs"), "local_algorithm"),
     (dict(global_search="random"), "global_search"),
+    (dict(polish_functional="l1"), "polish_functional"),
+    (dict(estimate="median"), "estimate"),
+    (dict(branches=-1), "branches"),
+    (dict(branches=1.5), "branches"),
 ])
 def test_bad_inputs(kwargs, match):
     system = presets.bubble_tank()
@@ -89,3 +93,24 @@ def test_box_on_the_brightest_glare_point_disc():
     fit = fit_particle(img, system, box, box_reference="brightest")
     assert abs(fit.x - x) < 0.5 * system.object_pixel_size
     assert abs(fit.d - d) < 1e-6
+
+
+def test_uncertainty_follows_the_noise_and_covers_the_error():
+    """The likelihood uncertainty must grow with the pixel noise and bracket the actual error."""
+    system = presets.bubble_tank()
+    shape = (120, 120)
+    z, d = 3.5e-3, 120e-6
+    x, y = system.from_pixels(60.2, 59.6, z, shape)
+    clean = ipicl.render(system, ipicl.Particles(x, y, z, d), shape, backend="numpy")
+    clean = clean / clean.max()
+    box = ipicl.Box(60.6, 59.1, system.d_pi(z) / system.pixel_pitch - 0.6)
+    sig = {}
+    for std in (0.02, 0.2):
+        img = clean + np.random.default_rng(11).normal(0.0, std, shape)
+        fit = fit_particle(img, system, box)
+        u = np.array([fit.uncertainty[k] for k in "xyzd"])
+        err = np.abs(np.array([fit.x, fit.y, fit.z, fit.d]) - [x, y, z, d])
+        assert np.all(np.isfinite(u)) and np.all(u > 0)
+        assert np.all(err < 4 * u), (std, err, u)
+        sig[std] = u
+    assert np.all(sig[0.2] > 3 * sig[0.02])

@@ -37,12 +37,28 @@ def test_diameter_mismatch_ignores_fringe_phase_but_sees_frequency():
     assert np.allclose(batch, [same, other])
 
 
+def test_residual_mismatch_is_one_minus_r2_of_a_linear_fit():
+    rng = np.random.default_rng(4)
+    obs = rng.random((25, 31))
+    sims = np.stack([0.5 * obs + 0.4 * rng.random(obs.shape), rng.random(obs.shape), -obs + 0.01 * rng.random(obs.shape)])
+    ours = mismatch.residual_mismatch(sims, obs)
+    for sim, val in zip(sims, ours):
+        slope, icpt = np.polyfit(sim.ravel(), obs.ravel(), 1)
+        if slope < 0:  # the gain is constrained to be >= 0: a constant is the best fit then
+            slope, icpt = 0.0, obs.mean()
+        res = obs.ravel() - slope * sim.ravel() - icpt
+        assert val == pytest.approx((res @ res) / ((obs - obs.mean()) ** 2).sum(), rel=1e-10)
+    assert ours[2] == pytest.approx(1.0)
+    assert mismatch.residual_mismatch(3 * obs - 1, obs) == pytest.approx(0.0, abs=1e-12)
+
+
 @pytest.mark.parametrize("obs", [np.zeros((20, 20)), np.ones((20, 20)), np.full((20, 20), 255.0)])
 def test_constant_and_saturated_images_give_finite_values(obs):
     sim = np.random.default_rng(0).random((20, 20))
     assert np.isfinite(mismatch.position_mismatch(sim, obs))
     assert np.isfinite(mismatch.diameter_mismatch(sim, obs))
     assert np.isfinite(mismatch.position_mismatch(np.zeros((20, 20)), sim))
+    assert mismatch.residual_mismatch(sim, obs) == 1.0
 
 
 def test_bad_inputs():
