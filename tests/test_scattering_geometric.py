@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ipicl.scattering import debye_coefficients, debye_S1S2, fringe_separation
+from ipicl.scattering import debye_coefficients, debye_S1S2, fringe_separation, geometric
 from ipicl.scattering.geometric import fresnel_coefficients, go_amplitudes, ray_families, trace_rays
 from ipicl.scattering.mie import amplitude_sums
 
@@ -196,3 +196,17 @@ def test_ray_families_listing():
         ray_families(DROPLET, (-1,))
     with pytest.raises(ValueError, match="m must be"):
         fringe_separation(1.0, 0.5)
+
+
+@pytest.mark.parametrize("m", [1 / 1.333, 1.333, 1.5])
+def test_single_angle_fast_path_equals_the_vector_path(m):
+    """One angle is traced with plain floats (the optimiser's case); it must equal the array path."""
+    theta = np.r_[0.0, np.linspace(1e-6, np.pi - 1e-6, 97), np.pi, np.radians([82.79, 60.0, 137.5])]
+    orders = (0, 1, 2, 3)
+    vec = geometric._trace_rays(m, theta, orders)
+    for j, th in enumerate(theta):
+        one = geometric._trace_rays(m, np.array([th]), orders)
+        assert np.array_equal(one.exists[:, 0], vec.exists[:, j])
+        for name in ("tau", "tau_prime", "w", "dtheta_dtau", "divergence"):
+            a, b = getattr(one, name)[:, 0], getattr(vec, name)[:, j]
+            assert np.allclose(a, b, rtol=1e-12, atol=1e-12, equal_nan=True), (name, th)

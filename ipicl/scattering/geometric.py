@@ -254,7 +254,73 @@ def _trace_rays_memo(m, orders, theta_bytes):
     return _trace_rays(m, np.frombuffer(theta_bytes, dtype=np.float64).copy(), orders)
 
 
+def _deviation1(m, p, tau):
+    """:func:`_deviation` for one float (an optimiser traces one angle at a time)."""
+    return 2.0 * tau - 2.0 * p * math.acos(min(max(math.cos(tau) / m, -1.0), 1.0))
+
+
+def _deviation_rate1(m, p, tau):
+    """:func:`_deviation_rate` for one float."""
+    if p == 0:
+        return 2.0
+    m_sin_taup = math.sqrt(max(m * m - math.cos(tau) ** 2, 0.0))
+    return 2.0 - 2.0 * p * math.sin(tau) / m_sin_taup if m_sin_taup > 0.0 else -math.inf
+
+
+def _solve_tau1(m, fam, target):
+    """:func:`_solve_tau` for one float: the same start and safeguarded Newton steps."""
+    tau = float(np.interp(target, fam._tp_table, fam._tau_table))
+    lo, hi = fam.tau_range
+    f = _deviation1(m, fam.p, tau) - target
+    for _ in range(_NEWTON_STEPS):
+        rate = _deviation_rate1(m, fam.p, tau)
+        step = f / rate if math.isfinite(rate) and rate != 0.0 else 0.0
+        trial = min(max(tau - step, lo), hi)
+        f_trial = _deviation1(m, fam.p, trial) - target
+        if abs(f_trial) < abs(f):
+            tau, f = trial, f_trial
+    return tau
+
+
+def _trace_ray1(m, theta, orders):
+    """:func:`_trace_rays` for a single angle in plain floats: ~5x faster than size-1 arrays."""
+    fams = _families(m, orders)
+    n_f = len(fams)
+    exists = np.zeros((n_f, 1), dtype=bool)
+    tau = np.zeros((n_f, 1))
+    taup = np.zeros((n_f, 1))
+    rate = np.full((n_f, 1), 2.0)
+    divergence = np.full((n_f, 1), 0.25)
+    w = np.zeros((n_f, 1))
+    th = float(theta[0])
+    sin_theta = math.sin(th)
+    at_pole = th == 0.0 or th == math.pi
+    for i, fam in enumerate(fams):
+        ok = fam.theta_range[0] <= th <= fam.theta_range[1] and not (fam.q < 0 and at_pole)
+        exists[i, 0] = ok
+        if fam.p == 0:
+            t = 0.5 * th
+        else:
+            t = _solve_tau1(m, fam, 2.0 * math.pi * fam.k + fam.q * th) if ok else 0.5 * (
+                fam.tau_range[0] + fam.tau_range[1])
+            taup[i, 0] = math.acos(min(max(math.cos(t) / m, -1.0), 1.0))
+            r = _deviation_rate1(m, fam.p, t)
+            rate[i, 0] = r
+            abs_rate = max(abs(r), _MIN_DEFLECTION_RATE)
+            cos_t = math.cos(t)
+            if sin_theta < 1e-9 and cos_t < 1e-9:
+                dv = math.sin(t) / abs_rate ** 2
+            else:
+                dv = math.sin(t) * cos_t / (max(sin_theta, 1e-12) * abs_rate)
+            divergence[i, 0] = dv if math.isfinite(dv) else 0.0
+        tau[i, 0] = t
+        w[i, 0] = fam.q * math.cos(t) if ok else 0.0
+    return Rays(fams, theta, exists, tau, taup, w, rate, divergence)
+
+
 def _trace_rays(m, theta, orders):
+    if theta.size == 1:
+        return _trace_ray1(m, theta, orders)
     fams = _families(m, orders)
     n_f, n_t = len(fams), theta.size
     exists = np.zeros((n_f, n_t), dtype=bool)
