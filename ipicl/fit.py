@@ -75,6 +75,9 @@ class FitSettings:
     polish_functional : {"residual", "ssim"}
         Stage-3 functional: least-squares residual (likelihood; default) or ``P_pos`` of the
         interference image plus ``P_dia``.
+    lattice : bool
+        Residual polish: start from the best point of a (z, d) lattice scan over the whole z
+        interval (branches of the fringe phase), not only from stage 1's z.
     branches : int
         Neighbouring fringe branches fitted on each side of the best one (residual polish; the
         walk goes on past them while the outermost is still the best). 0: none.
@@ -114,6 +117,7 @@ class FitSettings:
     polish_scan_um: float = 1.5
     polish_evals: int = 80
     polish_functional: str = "residual"
+    lattice: bool = True
     branches: int = 2
     estimate: str = "map"
     ensemble: int = 0
@@ -331,6 +335,10 @@ def _minimise(fun, x0, lower, upper, algorithm, maxeval, xtol, global_search=Fal
         opt.set_xtol_rel(xtol)
         opt.set_initial_step(np.full(dim, 0.1))
     s0 = np.clip((best["x"] - lower) / span, 0, 1)
+    if not global_search and np.any((s0 < 0.1) | (s0 > 0.9)):
+        # BOBYQA moves a start within one initial step of a bound before its first evaluation:
+        # evaluate the start itself, so the result is never worse than it
+        wrapped(s0, None)
     try:
         opt.optimize(s0)
     except (nlopt.RoundoffLimited, nlopt.ForcedStop):
@@ -387,16 +395,22 @@ def _recentre_on_particle(prob, d):
 
 
 def _fringe_period(system, d):
-    """Change of d (m) that turns the fringe phase by one period (relative glare-point phase)."""
-    from .scattering import glare_points
+    """Change of d (m) that turns the fringe phase by one period (relative glare-point phase).
+
+    The glare points' phases are geometric optics (the Debye correction only scales their
+    magnitudes), so the cached emitter table gives them.
+    """
+    from .scattering import emitter_table
 
     h = 1e-9
-    g1, g2 = glare_points(system, d), glare_points(system, d + h)
-    if g1.amplitude.size < 2 or g2.amplitude.size != g1.amplitude.size:
+    theta = system.scattering_angle
+    _, a1, v1 = emitter_table(system, [d], theta)
+    _, a2, v2 = emitter_table(system, [d + h], theta)
+    a1, a2 = a1[0][v1[0]], a2[0][v2[0]]
+    if a1.size < 2 or a2.size != a1.size:
         return None
-    i, j = np.argsort(-np.abs(g1.amplitude))[:2]
-    rel = lambda g: g.amplitude[i] * np.conj(g.amplitude[j])  # noqa: E731
-    rate = np.angle(rel(g2) * np.conj(rel(g1))) / h
+    i, j = np.argsort(-np.abs(a1))[:2]
+    rate = np.angle(a2[i] * np.conj(a2[j]) * np.conj(a1[i] * np.conj(a1[j]))) / h
     return abs(2 * np.pi / rate) if rate != 0 else None
 
 
@@ -494,6 +508,29 @@ def _polish_residual(prob, st, p2, alternatives=()):
             return p
         return np.r_[p[:3], ds[int(np.argmin([fun(np.r_[p[:3], d]) for d in ds]))]]
 
+    def lattice(p):
+        """Best start on a (z, d) lattice over the whole z interval.
+
+        The residual's minima form a lattice: one fringe-phase period apart in d, with z
+        shifting from branch to branch, and the start's z (stage 1, fringe-free image) can be
+        biased by several branches where PIs overlap. So z is sampled over its interval and, at
+        each z, d along the valley of constant fringe frequency (d ~ |B_tot(z)|) at quarter
+        periods over one full period: every branch and fringe phase is seen once.
+        """
+        per = period_at(p[3])
+        if not per:
+            return p
+        n_z = int(min(max(np.ceil((hi_all[2] - lo_all[2]) / (prob.system.dz_per_pixel(p[2]) / 8)), 3), 40))
+        zs = np.linspace(lo_all[2], hi_all[2], n_z)
+        b0 = abs(float(prob.system.b_tot(p[2])))
+        pts = [np.r_[p[:2], z, p[3] * abs(float(prob.system.b_tot(z))) / b0 + k * per / 4]
+               for z in zs for k in range(-2, 2)]
+        pts = [q for q in pts if lo_all[3] <= q[3] <= hi_all[3]] or [p]
+        vals = np.array([fun(q) for q in pts])
+        best = [pts[i] for i in np.argsort(vals)[:3]]
+        fits = [local(q, max(10, st.polish_evals // 4)) for q in best]
+        return min(fits, key=lambda r: r[1])[0]
+
     def local(p0, budget):
         per = period_at(p0[3])
         w = per / 3 if per else 0.5e-6
@@ -502,7 +539,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
         hi[3] = min(hi_all[3], p0[3] + w)
         return _minimise(fun, np.clip(p0, lo, hi), lo, hi, st.local_algorithm, budget, st.xtol)
 
-    start = scan(p2)
+    start = lattice(scan(p2)) if st.lattice else scan(p2)
     if alternatives:
         screened = [local(start, max(10, st.polish_evals // 3))]
         screened += [local(scan(np.r_[p2[:3], d]), max(10, st.polish_evals // 3)) for d in alternatives]
