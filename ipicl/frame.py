@@ -11,6 +11,9 @@ The paper optimises all 4N parameters of a frame at once. Here:
   with the bright one already in the model); a second sweep refits each particle with all the
   others in place from its previous estimate (its diameter searched again: the background changed);
   further sweeps run only the final stage, a Gauss-Seidel polish of the cluster.
+* **Joint polish.** Last, a cluster of up to ``joint_max`` particles is refined on all its 4N
+  parameters at once (least-squares residual of the cluster's window, each d held to its fringe
+  branch): one-at-a-time sweeps stop where two overlapping particles would have to move together.
 """
 
 from dataclasses import dataclass
@@ -18,7 +21,9 @@ import time
 
 import numpy as np
 
-from .fit import FitSettings, ParticleFit, _Problem, _check_image, _solve, snippet_window
+from . import mismatch
+from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _minimise, _solve,
+                  snippet_window)
 from .render import footprints, render
 from .scene import Emitters, Particles
 
@@ -134,8 +139,40 @@ def _brightness(image, box):
     return float(patch.mean()) if patch.size else 0.0
 
 
+def _joint_polish(img, system, boxes, cluster, est, st, u, budget):
+    """Refine all particles of a cluster together on the residual of their common window.
+
+    Returns the new estimates (rows of x, y, z, d for ``cluster``) or None when the joint fit
+    does not lower the residual.
+    """
+    probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
+    wins = [p.window for p in probs]
+    r0, c0 = min(w[0] for w in wins), min(w[1] for w in wins)
+    r1, c1 = max(w[0] + w[2] for w in wins), max(w[1] + w[3] for w in wins)
+    window = (r0, c0, r1 - r0, c1 - c0)
+    obs = img[r0:r1, c0:c1]
+    start = np.array([est[i] for i in cluster], dtype=float)
+    lower = np.array([p.lower for p in probs])
+    upper = np.array([p.upper for p in probs])
+    for k, d in enumerate(start[:, 3]):
+        # each d stays on its fringe branch: the sweeps chose the branch
+        per = _fringe_period(system, d) or 1e-6
+        lower[k, 3], upper[k, 3] = max(lower[k, 3], d - per / 3), min(upper[k, 3], d + per / 3)
+    start = np.clip(start, lower, upper)
+    kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
+
+    def fun(v):
+        q = v.reshape(-1, 4)
+        sim = render(system, Particles(q[:, 0], q[:, 1], q[:, 2], q[:, 3]), img.shape, mode="intensity", **kw)
+        return mismatch.residual_mismatch(np.sqrt(sim) if st.observable == "modulus" else sim, obs)
+
+    f0 = fun(start.ravel())
+    v, f = _minimise(fun, start.ravel(), lower.ravel(), upper.ravel(), st.local_algorithm, budget, st.xtol)
+    return v.reshape(-1, 4) if f < f0 else None
+
+
 def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=True, margin_px=None,
-              **settings):
+              joint_max=8, **settings):
     """Fit every particle of a frame, overlapping particles together.
 
     Parameters
@@ -155,6 +192,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         Solve overlap clusters independently (False: the whole frame is one cluster).
     margin_px : float, optional
         Growth of each box disc for the clustering; default ``box_uncertainty_px + 4``.
+    joint_max : int
+        Clusters of 2 to ``joint_max`` particles get a final joint polish of all their
+        parameters (0: none). The cost grows with the square of the cluster size.
     **settings
         Fields of :class:`ipicl.fit.FitSettings`.
 
@@ -184,6 +224,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         raise ValueError("boxes must hold at least one Box")
     if int(sweeps) != sweeps or sweeps < 1:
         raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
+    if int(joint_max) != joint_max or joint_max < 0:
+        raise ValueError(f"joint_max must be an integer >= 0, got {joint_max!r}")
     u = float(box_uncertainty_px)
     margin = u + 4.0 if margin_px is None else float(margin_px)
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
@@ -193,18 +235,20 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     for cluster in clusters:
         tc = time.perf_counter()
         order = sorted(cluster, key=lambda i: -_brightness(img, boxes[i]))
+        def problem(i):
+            others = [j for j in cluster if j != i and est[j] is not None]
+            window = snippet_window(img.shape, boxes[i], u)
+            bg = None
+            if others:
+                sel = np.array([est[j] for j in others])
+                bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st)
+            return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+
         for sweep in range(int(sweeps)):
             for i in order:
-                others = [j for j in cluster if j != i and est[j] is not None]
-                window = snippet_window(img.shape, boxes[i], u)
                 ti = time.perf_counter()
                 try:
-                    bg = None
-                    if others:
-                        sel = np.array([est[j] for j in others])
-                        bg = _background(system, img.shape, window,
-                                         Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st)
-                    prob = _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+                    prob = problem(i)
                 except ValueError as exc:
                     fits[i] = ParticleFit(np.nan, np.nan, np.nan, np.nan, "failed", dict.fromkeys("xyzd", np.nan),
                                           {}, 0, time.perf_counter() - ti, {}, f"ValueError: {exc}")
@@ -214,6 +258,19 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                 if fit.status != "failed" or fits[i] is None:
                     fits[i] = fit
                     est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
+        live = [i for i in cluster if est[i] is not None and fits[i].status != "failed"]
+        if st.polish and 2 <= len(live) <= joint_max:
+            tj = time.perf_counter()
+            joint = _joint_polish(img, system, boxes, live, est, st, u, min(60 * len(live), 600))
+            if joint is not None:
+                for i, q in zip(live, joint):
+                    est[i] = q
+                for i in live:
+                    # mismatches and status at the joint result, each with the others in place
+                    old = fits[i]
+                    prob = problem(i)
+                    prob.evals = old.evaluations
+                    fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
         timings["clusters"].append(time.perf_counter() - tc)
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):

@@ -33,6 +33,13 @@ def test_cached_background_equals_full_rerender():
     assert np.linalg.norm(cached_inc - full_inc) <= 1e-6 * np.linalg.norm(full_inc)
 
 
+def test_bad_joint_max():
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    with pytest.raises(ValueError, match="joint_max"):
+        ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], joint_max=-1)
+
+
 def test_overlap_clusters():
     b = [ipicl.Box(10, 10, 10), ipicl.Box(22, 10, 10), ipicl.Box(34, 10, 10), ipicl.Box(200, 200, 10)]
     assert overlap_clusters(b, margin_px=2) == [[0, 1, 2], [3]]
@@ -59,9 +66,10 @@ def test_cluster_splitting_is_exact():
 
 @pytest.mark.xfail(strict=True, reason=(
     "issue 5 open: in this noise-free 5-particle frame (cumulative IoA up to 0.21) x, y and z meet the "
-    "single-particle tolerances but d of two overlapped particles ends 1.06 and 1.07 um off, three "
-    "fringe-phase branches (tolerance 1 um): the one-particle-at-a-time sweeps stop in a local minimum "
-    "of the cluster"))
+    "single-particle tolerances but d of three overlapped particles ends 1.1-2.5 um off (3-7 fringe "
+    "branches; tolerance 1 um). Even with the other particles' true fields as background the "
+    "one-particle fit ends up to 5 um off: the global P_dia candidate of an overlapped PI is biased "
+    "by the cross-interference at the box position, and the joint polish keeps each d on its branch"))
 def test_five_particle_overlapping_frame():
     system = presets.bubble_tank()
     shape = (220, 260)
