@@ -271,6 +271,12 @@ class _Problem:
                   queue=self.st.queue, terms=self.st.terms)
         part = Particles(x, y, z, d)
         bg = self.background
+        if mode == "own":
+            # each particle's own fringes, no cross-interference between particles (see p_dia)
+            img = render(self.system, part, self.shape, mode="intensity", **kw)
+            if bg is not None:
+                img = img + bg.own
+            return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
             f = render(self.system, part, self.shape, mode="field", **kw) + bg.field
             img = f.real ** 2 + f.imag ** 2
@@ -287,7 +293,14 @@ class _Problem:
         return mismatch.position_mismatch(self._render(p, mode), self.obs)
 
     def p_dia(self, p):
-        return mismatch.diameter_mismatch(self._render(p, "intensity"), self.obs, self.st.pad, self.obs_spec)
+        """``P_dia`` of the particle with the others' own fringes but not their cross-interference.
+
+        The cross terms between overlapping particles oscillate with the particles' separation,
+        far faster than their own fringes and wrongly placed until every position is right; in
+        the model they bias the diameter search by microns (measured on a noise-free overlap
+        with the others' true fields), left out they act as noise.
+        """
+        return mismatch.diameter_mismatch(self._render(p, "own"), self.obs, self.st.pad, self.obs_spec)
 
     def p_residual(self, p):
         """Least-squares residual of the image with interference (``mismatch.residual_mismatch``)."""

@@ -74,10 +74,11 @@ def overlap_clusters(boxes, margin_px=4.0):
 
 @dataclass
 class _Background:
-    """Field and no-interference image of the fixed particles on one window."""
+    """Field, no-interference image and sum of own intensities of the fixed particles on one window."""
 
     field: np.ndarray
     incoherent: np.ndarray
+    own: np.ndarray
 
 
 def _background(system, shape, window, others, st):
@@ -95,8 +96,12 @@ def _background(system, shape, window, others, st):
     em = Emitters(em.x[reach], em.y[reach], em.z[reach], em.amplitude[reach], em.group[reach])
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
-    return _Background(render(system, em, shape, mode="field", **kw),
-                       render(system, em, shape, mode=mode, **kw))
+    own = 0
+    for g in np.unique(em.group):
+        sel = em.group == g
+        own = own + render(system, Emitters(em.x[sel], em.y[sel], em.z[sel], em.amplitude[sel], em.group[sel]),
+                           shape, mode="intensity", **kw)
+    return _Background(render(system, em, shape, mode="field", **kw), render(system, em, shape, mode=mode, **kw), own)
 
 
 @dataclass

@@ -66,10 +66,10 @@ def test_cluster_splitting_is_exact():
 
 @pytest.mark.xfail(strict=True, reason=(
     "issue 5 open: in this noise-free 5-particle frame (cumulative IoA up to 0.21) x, y and z meet the "
-    "single-particle tolerances but d of three overlapped particles ends 1.1-2.5 um off (3-7 fringe "
-    "branches; tolerance 1 um). Even with the other particles' true fields as background the "
-    "one-particle fit ends up to 5 um off: the global P_dia candidate of an overlapped PI is biased "
-    "by the cross-interference at the box position, and the joint polish keeps each d on its branch"))
+    "single-particle tolerances but d of three overlapped particles ends 1.1-1.8 um off (3-5 fringe "
+    "branches; tolerance 1 um), and more sweeps do not move them: the sweeps and the branch-keeping "
+    "joint polish stop on a wrong (z, d) lattice point of the cluster. With the other particles' true "
+    "fields as background each one-particle fit is within 0.72 um"))
 def test_five_particle_overlapping_frame():
     system = presets.bubble_tank()
     shape = (220, 260)
