@@ -61,8 +61,8 @@ def cmd_info(args):
 
 
 def cmd_demo(args):
-    """Render the bundled dense tracer frame (1280 x 1024) to a PNG; with --fit, fit a synthetic bubble frame."""
-    if args.fit:
+    """Fit a synthetic dense bubble frame end to end against its ground truth; --render: the render demo."""
+    if not args.render:
         return _demo_fit(args)
     import ipicl
 
@@ -84,7 +84,7 @@ def cmd_demo(args):
     print(f"rendered {len(scene)} tracers, {shape[1]} x {shape[0]} px, {precision} precision "
           f"in {seconds * 1e3:.1f} ms (second call; the first builds the kernels)")
     print(f"wrote {out.resolve()}")
-    print("next: `ipicl demo --fit` runs the inverse problem on a synthetic bubble frame")
+    print("next: `ipicl demo` runs the inverse problem on a synthetic bubble frame")
     return 0
 
 
@@ -136,7 +136,7 @@ def _demo_fit(args):
         hit = sum(f is not None for f in found)
         print(f"boxes: the TRUE boxes with uniform +-1 px errors (the detector found {hit} of {len(truth)} "
               f"bubbles within {u:g} px, {len(detected)} boxes in {t_detect:.2f} s)")
-    settings = dict(polish=not args.fast, ensemble=0 if args.fast else 1)
+    settings = dict(polish=not args.fast)
     sweeps = 1 if args.fast else 2
     res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, **settings)
     print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s ({res.seconds / len(boxes):.1f} s per particle; "
@@ -410,8 +410,8 @@ _FORMATTER = argparse.RawDescriptionHelpFormatter
 _MAIN_EPILOG = """\
 start here:
   ipicl info                      which OpenCL devices are found and used
-  ipicl demo                      render the bundled example frame (seconds)
-  ipicl demo --fit                fit a synthetic bubble frame and compare with its ground truth
+  ipicl demo                      detect and fit a synthetic bubble frame, errors vs its ground truth
+  ipicl demo --render             render the bundled 1280 x 1024 example frame (seconds)
   ipicl fit frames/ --system my_setup.toml --out results/
                                   detect and fit every frame of a folder, in parallel
   ipicl SUBCOMMAND --help         options and examples of each subcommand
@@ -429,7 +429,7 @@ examples:
       --boxes ../shared/data/fj_ipi/ --box-uncertainty-px 3 --d-range-um 20 200 --out fj_fit/
 
   # a quick look (no polish, one sweep), then the full fit of the same frames, resumable:
-  ipicl fit frames/*.tif --preset bubble_tank --out quick/ --no-polish --sweeps 1 --ensemble 0
+  ipicl fit frames/*.tif --preset bubble_tank --out quick/ --no-polish --sweeps 1
   ipicl fit frames/*.tif --preset bubble_tank --out full/ --resume    # rerun after an interruption
 
   # on a Dask cluster (`dask scheduler` + `dask worker tcp://host:8786 --nthreads 1` on each node):
@@ -462,23 +462,23 @@ def build_parser():
     p.add_argument("--device", type=int, default=None, help="device index from this list")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("demo", help="render the bundled example frame; --fit: fit a synthetic frame",
+    p = sub.add_parser("demo", help="fit a synthetic bubble frame end to end; --render: render the example frame",
                        description=cmd_demo.__doc__, formatter_class=_FORMATTER, epilog="""\
 examples:
-  ipicl demo                      render 1280 x 1024 px of dense tracers, print device and time
-  ipicl demo --fit                6 bubbles on 320 x 256 px: detect, fit, errors vs ground truth (~1 min)
-  ipicl demo --fit --fast         the same without the final polish stage (less accurate, faster)""")
+  ipicl demo                      6 bubbles on 320 x 256 px: detect, fit, errors vs ground truth (~1 min)
+  ipicl demo --fast               the same without the final polish stage (less accurate, faster)
+  ipicl demo --render             render 1280 x 1024 px of dense tracers, print device and time""")
     p.add_argument("--out", default=None,
-                   help="output PNG (default ipicl-demo.png; with --fit ipicl-demo-fit.png and a _residual.png)")
+                   help="output PNG (default ipicl-demo-fit.png and a _residual.png; with --render ipicl-demo.png)")
     p.add_argument("--precision", choices=("single", "double"), default="single",
                    help="OpenCL accumulation precision of the render (default: %(default)s)")
     p.add_argument("--device", type=int, default=None, help="OpenCL device index (see `ipicl info`)")
-    p.add_argument("--fit", action="store_true", help="fit a synthetic bubble frame instead of rendering")
-    p.add_argument("--particles", type=int, default=6, help="bubbles in the --fit frame (default %(default)s)")
+    p.add_argument("--render", action="store_true", help="render the bundled tracer frame instead of fitting")
+    p.add_argument("--particles", type=int, default=6, help="bubbles in the fitted frame (default %(default)s)")
     p.add_argument("--noise-var", type=float, default=0.01,
-                   help="noise variance of the --fit frame, in units of its maximum (default %(default)s)")
-    p.add_argument("--seed", type=int, default=7, help="seed of the --fit frame (default %(default)s)")
-    p.add_argument("--fast", action="store_true", help="--fit without polish, one sweep")
+                   help="noise variance of the fitted frame, in units of its maximum (default %(default)s)")
+    p.add_argument("--seed", type=int, default=7, help="seed of the fitted frame (default %(default)s)")
+    p.add_argument("--fast", action="store_true", help="fit without polish, one sweep")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("system", help="optical system files", description="Inspect optical system files.",
@@ -564,7 +564,8 @@ errors of --box-error-px, standing in for a detector).""")
                    help="diameter search interval (um, default 20 300)")
     g.add_argument("--sweeps", type=int, default=3, metavar="N", help="passes over each overlap cluster (default %(default)s)")
     g.add_argument("--no-polish", action="store_true", help="skip the final stage (faster, less accurate)")
-    g.add_argument("--ensemble", type=int, metavar="N", help="perturbed restarts for the uncertainties (default 1; 0: none)")
+    g.add_argument("--ensemble", type=int, metavar="N", help="perturbed restarts of the final stage (default 0); with the default residual polish "
+                   "they are extra starts, the uncertainties come from the likelihood")
     g.add_argument("--side", type=int, choices=(1, -1), help="side of focus: 1 beyond the focal plane (default)")
     g.add_argument("--observable", choices=("intensity", "modulus"), help="what the frames hold (default intensity)")
     g.add_argument("--backend", choices=("numpy", "opencl"), help="forward model of the fit (default numpy)")

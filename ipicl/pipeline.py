@@ -61,7 +61,7 @@ COLUMNS = (
     ("mismatch_diameter", float, "P_dia: -correlation of the Fourier magnitudes"),
     ("mismatch_coherent", float, "-SSIM of the image with interference (residual quality)"),
     ("mismatch_total", float, "P_pos + P_dia"),
-    ("u_x", float, "uncertainty of x (m, nan without ensemble)"),
+    ("u_x", float, "uncertainty of x (m; nan with --no-polish and --ensemble 0)"),
     ("u_y", float, "uncertainty of y (m)"),
     ("u_z", float, "uncertainty of z (m)"),
     ("u_d", float, "uncertainty of d (m)"),

@@ -51,14 +51,14 @@ def test_info(capsys):
 
 def test_demo_renders_fast(tmp_path, capsys):
     t0 = time.perf_counter()
-    assert main(["demo", "--out", str(tmp_path / "demo.png")]) == 0
-    assert time.perf_counter() - t0 < 30  # README's quick start; < 10 s on a warm machine
+    assert main(["demo", "--render", "--out", str(tmp_path / "demo.png")]) == 0
+    assert time.perf_counter() - t0 < 30  # < 10 s on a warm machine
     out = capsys.readouterr().out
     assert "device:" in out and "ms" in out and (tmp_path / "demo.png").stat().st_size > 0
 
 
 def test_demo_fit_fast(tmp_path, capsys):
-    assert main(["demo", "--fit", "--fast", "--particles", "2", "--out", str(tmp_path / "fit.png")]) == 0
+    assert main(["demo", "--fast", "--particles", "2", "--out", str(tmp_path / "fit.png")]) == 0
     out = capsys.readouterr().out
     assert "boxes:" in out and "median |d error|" in out
     assert (tmp_path / "fit.png").is_file() and (tmp_path / "fit_residual.png").is_file()
@@ -66,7 +66,7 @@ def test_demo_fit_fast(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_fit_full(tmp_path, capsys):
-    assert main(["demo", "--fit", "--out", str(tmp_path / "fit.png")]) == 0
+    assert main(["demo", "--out", str(tmp_path / "fit.png")]) == 0
     assert "median |d error|" in capsys.readouterr().out
 
 
