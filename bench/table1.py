@@ -57,6 +57,8 @@ def make_case(seed, noise_var):
 def run_one(args):
     seed, noise_var, configs = args
     import ipicl
+    from ipicl.scattering.geometric import _trace_rays_memo
+    from ipicl.scattering.glare import _emitter_table_memo
 
     system, obs, truth, (col, row, d_px), err = make_case(seed, noise_var)
     out = {"truth": truth}
@@ -65,14 +67,19 @@ def run_one(args):
         fb = ipicl.baseline.fft_bb(obs, system, box1)
         zb = fb.z
         xb, yb = system.from_pixels(box1.x_px, box1.y_px, zb)
-        out["FFT+BB (+-1 px)"] = ((float(xb), float(yb), zb, fb.d), 0.0, "ok")
+        out["FFT+BB (+-1 px)"] = ((float(xb), float(yb), zb, fb.d), 0.0, "ok", (np.nan,) * 4)
     except ValueError as exc:
-        out["FFT+BB (+-1 px)"] = ((np.nan,) * 4, 0.0, f"failed: {exc}")
+        out["FFT+BB (+-1 px)"] = ((np.nan,) * 4, 0.0, f"failed: {exc}", (np.nan,) * 4)
     for label, scale, settings in configs:
+        # each setting starts from cold glare-point memos: a setting run after another on the
+        # same particle would otherwise reuse its evaluations and look faster than it is
+        _emitter_table_memo.cache_clear()
+        _trace_rays_memo.cache_clear()
         box = ipicl.Box(col + scale * err[0], row + scale * err[1], d_px + scale * err[2])
         t0 = time.perf_counter()
         fit = ipicl.fit_particle(obs, system, box, box_uncertainty_px=float(scale), **settings)
-        out[label] = ((fit.x, fit.y, fit.z, fit.d), time.perf_counter() - t0, fit.status)
+        out[label] = ((fit.x, fit.y, fit.z, fit.d), time.perf_counter() - t0, fit.status,
+                      tuple(fit.uncertainty[k] for k in "xyzd"))
     return out
 
 
@@ -91,8 +98,13 @@ def summarise(results, labels):
         err = np.abs(est - truth) * 1e6
         secs = np.array([r[label][1] for r in results])
         failed = sum(1 for r in results if r[label][2].startswith("failed"))
+        unc = np.array([r[label][3] for r in results], dtype=float) * 1e6
+        # share of particles whose error lies within twice the reported uncertainty (0.95 if
+        # the uncertainty were a calibrated Gaussian standard deviation); nan where none is reported
+        has = np.isfinite(unc).all(axis=1)
+        cover = (err[has] <= 2 * unc[has]).mean(axis=0) if has.any() else np.full(4, np.nan)
         rows[label] = dict(median=np.nanmedian(err, axis=0), outliers=int(np.sum(~(err[:, 3] <= 10))),
-                           seconds=float(np.median(secs)), failed=failed, n=len(results))
+                           seconds=float(np.median(secs)), failed=failed, n=len(results), cover=cover)
     return rows
 
 
@@ -119,6 +131,12 @@ def write_table(rows, args, elapsed, path):
         paper = PAPER.get(label)
         lines.append(f"| {label} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[3]:.3f} | {r['outliers']} / {r['n']} | "
                      f"{r['failed']} | {r['seconds']:.2f} | {', '.join(map(str, paper)) if paper else '-'} |")
+    lines += ["", "Reported uncertainty: share of particles with |error| <= 2 x uncertainty (0.95 for a calibrated",
+              "Gaussian standard deviation):", "", "| method | x | y | z | d |", "| --- | ---: | ---: | ---: | ---: |"]
+    for label, r in rows.items():
+        if label.startswith("InvP") and np.isfinite(r["cover"]).all():
+            c = r["cover"]
+            lines.append(f"| {label} | {c[0]:.2f} | {c[1]:.2f} | {c[2]:.2f} | {c[3]:.2f} |")
     lines += ["", "Improvement factors (FFT+BB median error / InvP median error):", "",
               "| method | x | y | z | d |", "| --- | ---: | ---: | ---: | ---: |"]
     for label, r in rows.items():
