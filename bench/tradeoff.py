@@ -4,7 +4,7 @@ Usage: python bench/tradeoff.py [--n 12] [--workers 2]
 
 The table 1 protocol (bench/table1.py) on n particles with +-1 px boxes, once per setting:
 global search (grid size, DIRECT budget), local algorithm, tolerance, zero padding, aperture
-terms, the polish stage. Writes tradeoff.md and tradeoff.png.
+terms, the polish stage (functional, fringe branches, point estimate, budget). Writes tradeoff.md and tradeoff.png.
 """
 
 import argparse
@@ -23,9 +23,13 @@ import table1  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 SETTINGS = [
-    ("default", {}),
+    ("default (residual polish, best branch)", {}),
     ("no polish (paper stages)", dict(polish=False, ensemble=0)),
-    ("no ensemble", dict(ensemble=0)),
+    ("SSIM polish + 1 restart (previous default)", dict(polish_functional="ssim", ensemble=1)),
+    ("posterior mean over branches", dict(estimate="mean")),
+    ("1 neighbour branch per side", dict(branches=1)),
+    ("no neighbour branches", dict(branches=0)),
+    ("polish budget 40", dict(polish_evals=40)),
     ("grid 30", dict(grid_steps=30)),
     ("grid 100", dict(grid_steps=100)),
     ("DIRECT-L 60", dict(global_search="direct", direct_evals=60)),
@@ -72,13 +76,14 @@ def main():
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread",
         f"- table 1 protocol, {args.n} bubbles, +-1 px boxes, noise variance {args.noise_var}; same particles and boxes for every row",
         "",
-        "| setting | s / particle | median d err (um) | median z err (um) | median x err (um) | d outliers | Pareto |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| setting | s / particle | median d err (um) | median z err (um) | median x err (um) | d outliers | "
+        "d within 2 sigma | Pareto |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for i, k in enumerate(labels):
         r = rows[k]
         lines.append(f"| {k} | {r['seconds']:.2f} | {r['median'][3]:.3f} | {r['median'][2]:.2f} | {r['median'][0]:.2f} | "
-                     f"{r['outliers']} / {r['n']} | {'yes' if i in front else ''} |")
+                     f"{r['outliers']} / {r['n']} | {r['cover'][3]:.2f} | {'yes' if i in front else ''} |")
     b = rows["FFT+BB (+-1 px)"]
     lines += ["", f"FFT+BB on the same particles: median d error {b['median'][3]:.3f} um, {b['outliers']} outliers."]
     (out / "tradeoff.md").write_text("\n".join(lines) + "\n")
