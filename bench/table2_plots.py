@@ -1,6 +1,7 @@
 """Paper figs. 18 and 19 from the per-particle CSV of bench/table2.py (no fitting).
 
 Usage: python bench/table2_plots.py [--csv bench/results/table2_particles.csv] [--out-dir bench/results]
+[--tag low_noise]
 
 fig18_error_vs_ioa.png: |d error| of FFT+BB and InvP (+-1 px) against the cumulative IoA of each
 particle, every particle plus the median per IoA bin (IoA = 0 on its own, then bins of 0.2).
@@ -127,6 +128,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--csv", default=str(ROOT / "bench" / "results" / "table2_particles.csv"))
     parser.add_argument("--out-dir", default=str(ROOT / "bench" / "results"))
+    parser.add_argument("--tag", default="", help="suffix of the output names (e.g. low_noise)")
     args = parser.parse_args()
     p = read_particles(args.csv)
     out = Path(args.out_dir)
@@ -136,9 +138,11 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig18(p, out / "fig18_error_vs_ioa.png", plt)
-    fig19(p, out / "fig19_frames.png", plt)
-    print(f"wrote {out / 'fig18_error_vs_ioa.png'} and {out / 'fig19_frames.png'}")
+    tag = f"_{args.tag}" if args.tag else ""
+    f18, f19 = out / f"fig18_error_vs_ioa{tag}.png", out / f"fig19_frames{tag}.png"
+    fig18(p, f18, plt)
+    fig19(p, f19, plt)
+    print(f"wrote {f18} and {f19}")
 
 
 if __name__ == "__main__":
