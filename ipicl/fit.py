@@ -576,9 +576,10 @@ def _polish_residual(prob, st, p2, alternatives=()):
             prev, step = best_p, np.array([0, 0, 0, sgn * period])
             for k in range(1, st.branches + 4):
                 guess = prev + step
-                if not lo_all[3] <= guess[3] <= hi_all[3]:
+                # a branch just beyond the d bound is the bound itself (d at d_min or d_max)
+                if not lo_all[3] - period / 2 < guess[3] < hi_all[3] + period / 2:
                     break
-                p, fp = local(guess, budget)
+                p, fp = local(np.clip(guess, lo_all, hi_all), budget)
                 cands.append((p, fp))
                 # the next branch continues along the valley the last step found (z moves with d)
                 step, prev = p - prev, p
