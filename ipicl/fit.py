@@ -118,7 +118,7 @@ class FitSettings:
     polish_evals: int = 80
     polish_functional: str = "residual"
     lattice: bool = True
-    branches: int = 2
+    branches: int = 1
     estimate: str = "map"
     ensemble: int = 0
     pad: int = 2
