@@ -23,11 +23,11 @@ import table1  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 SETTINGS = [
-    ("default (residual polish, best branch)", {}),
+    ("default (residual polish, best branch, 1 neighbour per side)", {}),
     ("no polish (paper stages)", dict(polish=False, ensemble=0)),
     ("SSIM polish + 1 restart (previous default)", dict(polish_functional="ssim", ensemble=1)),
     ("posterior mean over branches", dict(estimate="mean")),
-    ("1 neighbour branch per side", dict(branches=1)),
+    ("2 neighbour branches per side", dict(branches=2)),
     ("no neighbour branches", dict(branches=0)),
     ("polish budget 40", dict(polish_evals=40)),
     ("grid 30", dict(grid_steps=30)),
