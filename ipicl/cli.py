@@ -109,6 +109,7 @@ def _demo_fit(args):
     import ipicl
     from .detect import detect
     from .plots import model_image, overlay, pi_circles, residual_panels, write_png
+    from .scattering import glare_points
 
     system = presets.bubble_tank()
     z_range = (2e-3, 5e-3)
@@ -120,15 +121,25 @@ def _demo_fit(args):
     col, row = system.to_pixels(truth.x, truth.y, truth.z, img.shape)
     d_px = np.atleast_1d(system.d_pi(truth.z)) / system.pixel_pitch
     true_boxes = [ipicl.Box(c, r, d) for c, r, d in zip(col, row, d_px)]
+    # a detector sees the brightest glare point's disc, w d / 2 from the particle centre
+    seen = []
+    for x, y, z, d, dp in zip(truth.x, truth.y, truth.z, truth.d, d_px):
+        g = glare_points(system, d, float(system.scattering_angle_at(x, z)))
+        w = float(g.w[int(np.argmax(np.abs(g.amplitude)))]) if g.w.size else 0.0
+        c, r = system.to_pixels(x - w * d / 2, y, z, img.shape)
+        seen.append(ipicl.Box(float(c), float(r), float(dp)))
     t0 = time.perf_counter()
     detected = detect(img, system, z_range_m=z_range)
     t_detect = time.perf_counter() - t0
-    found = _match(detected, true_boxes, u)
+    found = _match(detected, seen, u)
     print(f"synthetic frame: {len(truth)} bubbles, 320 x 256 px, noise variance {args.noise_var:g} "
           f"(bubble_tank preset, seed {args.seed}) in {t_synth:.1f} s")
+    settings = dict(polish=not args.fast)
     if all(f is not None for f in found):
         boxes = [detected[f] for f in found]
-        print(f"boxes: detected ({len(detected)} found in {t_detect:.2f} s; every bubble within {u:g} px)")
+        settings["box_reference"] = "brightest"
+        print(f"boxes: detected ({len(detected)} found in {t_detect:.2f} s; every bubble's brightest glare-point "
+              f"disc within {u:g} px)")
     else:
         rng = np.random.default_rng(args.seed)
         boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2])
@@ -136,7 +147,6 @@ def _demo_fit(args):
         hit = sum(f is not None for f in found)
         print(f"boxes: the TRUE boxes with uniform +-1 px errors (the detector found {hit} of {len(truth)} "
               f"bubbles within {u:g} px, {len(detected)} boxes in {t_detect:.2f} s)")
-    settings = dict(polish=not args.fast)
     sweeps = 1 if args.fast else 2
     res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, **settings)
     print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s ({res.seconds / len(boxes):.1f} s per particle; "
