@@ -109,7 +109,6 @@ def _demo_fit(args):
     import ipicl
     from .detect import detect
     from .plots import model_image, overlay, pi_circles, residual_panels, write_png
-    from .scattering import glare_points
 
     system = presets.bubble_tank()
     z_range = (2e-3, 5e-3)
@@ -122,12 +121,7 @@ def _demo_fit(args):
     d_px = np.atleast_1d(system.d_pi(truth.z)) / system.pixel_pitch
     true_boxes = [ipicl.Box(c, r, d) for c, r, d in zip(col, row, d_px)]
     # a detector sees the brightest glare point's disc, w d / 2 from the particle centre
-    seen = []
-    for x, y, z, d, dp in zip(truth.x, truth.y, truth.z, truth.d, d_px):
-        g = glare_points(system, d, float(system.scattering_angle_at(x, z)))
-        w = float(g.w[int(np.argmax(np.abs(g.amplitude)))]) if g.w.size else 0.0
-        c, r = system.to_pixels(x - w * d / 2, y, z, img.shape)
-        seen.append(ipicl.Box(float(c), float(r), float(dp)))
+    seen = [ipicl.Box(*map(float, c)) for c in pi_circles(system, truth, img.shape)]
     t0 = time.perf_counter()
     detected = detect(img, system, z_range_m=z_range)
     t_detect = time.perf_counter() - t0
