@@ -560,8 +560,9 @@ def _polish_residual(prob, st, p2, alternatives=()):
     period = period_at(start[3])
     width = period / 3 if period else 0.5e-6
     best_p, best_f = local(start, st.polish_evals)
-    if fun(p2) < best_f:
-        best_p, best_f = p2, fun(p2)
+    f2 = fun(p2)
+    if f2 < best_f:
+        best_p, best_f = p2, f2
     rng = np.random.default_rng(st.seed)
     for _ in range(st.ensemble):
         jitter = rng.uniform(-0.03, 0.03, 4) * (hi_all - lo_all)
