@@ -229,6 +229,19 @@ def snippet_window(shape, box, u):
     return (r0, c0, max(r1 - r0, 0), max(c1 - c0, 0))
 
 
+def piston_phase(system, x, z):
+    """Phase (rad, in [0, 2 pi)) common to all glare points of a particle at (x, z), float64.
+
+    ``k n z`` (the renderer's path from the particle to the focal plane) plus the illuminating
+    wave's phase at the particle, ``k n (x sin theta_0 - z cos theta_0)`` (``Particles.emitters``).
+    Dividing a particle's field by ``exp(i piston)`` leaves a field that varies on the scale of
+    the PI's size and fringes, not of the wavelength.
+    """
+    k_n = 2 * np.pi / system.wavelength * system.n_medium
+    th0 = system.scattering_angle
+    return np.mod(k_n * (z + x * np.sin(th0) - z * np.cos(th0)), 2 * np.pi)
+
+
 class _Problem:
     """Snippet, bounds and objective functions of one particle."""
 
@@ -261,10 +274,17 @@ class _Problem:
         if self.obs.max() == self.obs.min():
             raise ValueError("the image is constant inside the box: nothing to fit")
         self.obs_spec = mismatch.spectrum(self.obs, st.pad)
+        target = self.obs ** 2 if st.observable == "modulus" else self.obs
+        self._phase_target = (target - target.mean()).ravel()
         self.evals = 0
 
-    def _render(self, p, mode):
-        """Snippet of the frame model with this particle at p and the background (other particles)."""
+    def _render(self, p, mode, psi=None):
+        """Snippet of the frame model with this particle at p and the background (other particles).
+
+        With a background, ``"intensity"`` is ``|exp(i psi) f + B|^2``, ``f`` the particle's field
+        without its piston phase, at the given ``psi`` (rad) or else at the one that fits the
+        observed snippet best (:meth:`cross_phase`).
+        """
         x, y, z, d = p
         self.evals += 1
         kw = dict(window=self.window, precision=self.st.precision, backend=self.st.backend,
@@ -278,8 +298,12 @@ class _Problem:
                 img = img + bg.own
             return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
-            f = render(self.system, part, self.shape, mode="field", **kw) + bg.field
-            img = f.real ** 2 + f.imag ** 2
+            f = render(self.system, part, self.shape, mode="field", **kw) * np.exp(-1j * piston_phase(self.system, x, z))
+            if psi is None:
+                psi = self._fit_phase(f)
+            self.last_phase = psi
+            g = np.exp(1j * psi) * f + bg.field
+            img = g.real ** 2 + g.imag ** 2
         else:
             img = render(self.system, part, self.shape, mode=mode, **kw)
             if bg is not None:
@@ -287,6 +311,37 @@ class _Problem:
         if self.st.observable == "modulus" and mode == "intensity":
             return np.sqrt(img)
         return img
+
+    def _fit_phase(self, f):
+        """Phase psi of the particle's field against the background's that fits the snippet best.
+
+        ``|exp(i psi) f + B|^2 = |f|^2 + |B|^2 + 2 cos(psi) Re(f B*) - 2 sin(psi) Im(f B*)`` is
+        linear in (cos psi, sin psi): least squares with gain and offset, then psi = atan2.
+        """
+        bg = self.background
+        cross = f * np.conj(bg.field)
+        cols = np.stack([(f.real ** 2 + f.imag ** 2 + bg.power).ravel(), 2 * cross.real.ravel(),
+                         -2 * cross.imag.ravel()])
+        cols -= cols.mean(axis=1, keepdims=True)
+        gram = cols @ cols.T
+        scale = np.sqrt(np.diag(gram))
+        scale[scale == 0] = 1.0
+        rhs = cols @ self._phase_target / scale
+        coef = np.linalg.lstsq(gram / np.outer(scale, scale), rhs, rcond=1e-12)[0] / scale
+        return float(np.arctan2(coef[2], coef[1])) if (coef[1] or coef[2]) else 0.0
+
+    def cross_phase(self, p):
+        """Phase (rad) of the particle's piston-free field relative to the background's, at p.
+
+        The phase between two particles' fields is ``k n`` times the difference of their optical
+        paths, which changes by 2 pi per 0.4 um of z or x: far below what the PI's size and
+        position resolve. So it is not taken from (x, z) but fitted, in closed form, as a
+        nuisance parameter (:meth:`_fit_phase`); 0 without a background.
+        """
+        if self.background is None:
+            return 0.0
+        self._render(p, "intensity")
+        return self.last_phase
 
     def p_pos(self, p):
         mode = "incoherent_intensity" if self.st.observable == "intensity" else "incoherent_modulus"

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import mismatch
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _minimise, _solve,
-                  snippet_window)
+                  piston_phase, snippet_window)
 from .render import footprints, render
 from .scene import Emitters, Particles
 
@@ -74,18 +74,22 @@ def overlap_clusters(boxes, margin_px=4.0):
 
 @dataclass
 class _Background:
-    """Field, no-interference image and sum of own intensities of the fixed particles on one window."""
+    """The fixed particles on one window: their field, its power, the no-interference image and
+    the sum of their own intensities (each particle's fringes, no cross-interference)."""
 
     field: np.ndarray
+    power: np.ndarray
     incoherent: np.ndarray
     own: np.ndarray
 
 
-def _background(system, shape, window, others, st):
+def _background(system, shape, window, others, st, phases=None):
     """Cached images of ``others`` on ``window``; None when no footprint reaches the window.
 
-    The glare points are computed once and only the emitters whose footprint reaches the window
-    are rendered (twice: field and no-interference image).
+    Each particle's field enters with its piston phase (``fit.piston_phase``) replaced by its
+    entry of ``phases`` (rad; default: the piston itself, i.e. the field as rendered). The glare
+    points are computed once and only the emitters whose footprint reaches the window are
+    rendered.
     """
     em = others.emitters(system)
     col, row, rc, rr = footprints(system, em, shape)
@@ -96,12 +100,16 @@ def _background(system, shape, window, others, st):
     em = Emitters(em.x[reach], em.y[reach], em.z[reach], em.amplitude[reach], em.group[reach])
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
-    own = 0
+    own = field = 0
     for g in np.unique(em.group):
         sel = em.group == g
-        own = own + render(system, Emitters(em.x[sel], em.y[sel], em.z[sel], em.amplitude[sel], em.group[sel]),
-                           shape, mode="intensity", **kw)
-    return _Background(render(system, em, shape, mode="field", **kw), render(system, em, shape, mode=mode, **kw), own)
+        f = render(system, Emitters(em.x[sel], em.y[sel], em.z[sel], em.amplitude[sel], em.group[sel]),
+                   shape, mode="field", **kw)
+        own = own + f.real ** 2 + f.imag ** 2
+        if phases is not None:
+            f = f * np.exp(1j * (phases[g] - piston_phase(system, others.x[g], others.z[g])))
+        field = field + f
+    return _Background(field, field.real ** 2 + field.imag ** 2, render(system, em, shape, mode=mode, **kw), own)
 
 
 @dataclass
@@ -144,11 +152,12 @@ def _brightness(image, box):
     return float(patch.mean()) if patch.size else 0.0
 
 
-def _joint_polish(img, system, boxes, cluster, est, st, u, budget):
+def _joint_polish(img, system, boxes, cluster, est, phases, st, u, budget):
     """Refine all particles of a cluster together on the residual of their common window.
 
-    Returns the new estimates (rows of x, y, z, d for ``cluster``) or None when the joint fit
-    does not lower the residual.
+    Each particle's field enters with its fitted phase (``phases``, rad) in place of its piston
+    phase, held fixed. Returns the new estimates (rows of x, y, z, d for ``cluster``) or None
+    when the joint fit does not lower the residual.
     """
     probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
     wins = [p.window for p in probs]
@@ -166,9 +175,15 @@ def _joint_polish(img, system, boxes, cluster, est, st, u, budget):
     start = np.clip(start, lower, upper)
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
 
+    psi = np.array([phases[i] for i in cluster])
+
     def fun(v):
         q = v.reshape(-1, 4)
-        sim = render(system, Particles(q[:, 0], q[:, 1], q[:, 2], q[:, 3]), img.shape, mode="intensity", **kw)
+        f = 0
+        for k, (x, y, z, d) in enumerate(q):
+            f = f + render(system, Particles(x, y, z, d), img.shape, mode="field", **kw) * np.exp(
+                1j * (psi[k] - piston_phase(system, x, z)))
+        sim = f.real ** 2 + f.imag ** 2
         return mismatch.residual_mismatch(np.sqrt(sim) if st.observable == "modulus" else sim, obs)
 
     f0 = fun(start.ravel())
@@ -193,6 +208,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         Passes over each cluster: the first fits brightest first with the particles fitted so far
         as background; the second refits each particle with all the others in place (global
         diameter search included); later ones run only the final stage (interference image).
+        A particle alone in its cluster is fitted once.
     split : bool
         Solve overlap clusters independently (False: the whole frame is one cluster).
     margin_px : float, optional
@@ -236,6 +252,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     fits = [None] * len(boxes)
     est = [None] * len(boxes)
+    # phase of each particle's field in place of its piston (fit.piston_phase): fitted, not computed
+    phases = [0.0] * len(boxes)
     timings = {"clusters": []}
     for cluster in clusters:
         tc = time.perf_counter()
@@ -246,10 +264,12 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             bg = None
             if others:
                 sel = np.array([est[j] for j in others])
-                bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st)
+                bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
+                                 [phases[j] for j in others])
             return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
 
-        for sweep in range(int(sweeps)):
+        # a lone particle's problem does not change from sweep to sweep: one is enough
+        for sweep in range(int(sweeps) if len(cluster) > 1 else 1):
             for i in order:
                 ti = time.perf_counter()
                 try:
@@ -263,10 +283,12 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                 if fit.status != "failed" or fits[i] is None:
                     fits[i] = fit
                     est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
+                    if fit.status != "failed":
+                        phases[i] = prob.cross_phase(est[i])
         live = [i for i in cluster if est[i] is not None and fits[i].status != "failed"]
         if st.polish and 2 <= len(live) <= joint_max:
             tj = time.perf_counter()
-            joint = _joint_polish(img, system, boxes, live, est, st, u, min(60 * len(live), 600))
+            joint = _joint_polish(img, system, boxes, live, est, phases, st, u, min(60 * len(live), 600))
             if joint is not None:
                 for i, q in zip(live, joint):
                     est[i] = q
@@ -276,6 +298,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                     prob = problem(i)
                     prob.evals = old.evaluations
                     fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
+                    phases[i] = prob.cross_phase(est[i])
         timings["clusters"].append(time.perf_counter() - tc)
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):

@@ -362,7 +362,10 @@ def _apply_field_phase(field, geo):
     nr, nc = field.shape
     x2 = x2_0 + dx * np.arange(nc)
     y2 = y2_0 + dx * np.arange(nr)
-    return field * np.exp(1j * np.mod(ck * (y2[:, None] ** 2 + x2[None, :] ** 2), 2 * np.pi))
+    # separable: one complex exponential per row and per column, not per pixel
+    ex = np.exp(1j * np.mod(ck * x2 ** 2, 2 * np.pi))
+    ey = np.exp(1j * np.mod(ck * y2 ** 2, 2 * np.pi))
+    return field * ey[:, None] * ex[None, :]
 
 
 def render(system, scene, shape=None, *, mode="intensity", precision="single", queue=None,

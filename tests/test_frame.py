@@ -3,7 +3,7 @@ import pytest
 
 import ipicl
 from ipicl import presets, synth
-from ipicl.fit import FitSettings, _Problem, snippet_window
+from ipicl.fit import FitSettings, _Problem, piston_phase, snippet_window
 from ipicl.frame import _background, overlap_clusters
 
 
@@ -25,9 +25,14 @@ def test_cached_background_equals_full_rerender():
     bg = _background(system, shape, window, truth[[1, 2, 3]], st)
     prob = _Problem(img, system, boxes[i], 1.0, st, background=bg, window=window)
     p = np.array([truth.x[0], truth.y[0], truth.z[0], truth.d[0]])
-    cached = prob._render(p, "intensity")
+    true_phase = piston_phase(system, truth.x[0], truth.z[0])
+    cached = prob._render(p, "intensity", psi=true_phase)
     full = ipicl.render(system, truth, shape, window=window, backend="numpy")
     assert np.linalg.norm(cached - full) <= 1e-6 * np.linalg.norm(full)
+    # the phase between the particle and the others is fitted to the snippet: on this noise-free
+    # frame it is the true one
+    fitted = prob.cross_phase(p)
+    assert abs(np.angle(np.exp(1j * (fitted - true_phase)))) < 0.05
     cached_inc = prob._render(p, "incoherent_intensity")
     full_inc = ipicl.render(system, truth, shape, window=window, backend="numpy", mode="incoherent_intensity")
     assert np.linalg.norm(cached_inc - full_inc) <= 1e-6 * np.linalg.norm(full_inc)
@@ -64,12 +69,6 @@ def test_cluster_splitting_is_exact():
         assert np.array_equal(getattr(split.particles, name), getattr(joint.particles, name))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 5 open: in this noise-free 5-particle frame (cumulative IoA up to 0.21) x, y and z meet the "
-    "single-particle tolerances but d of three overlapped particles ends 1.1-1.8 um off (3-5 fringe "
-    "branches; tolerance 1 um), and more sweeps do not move them: the sweeps and the branch-keeping "
-    "joint polish stop on a wrong (z, d) lattice point of the cluster. With the other particles' true "
-    "fields as background each one-particle fit is within 0.72 um"))
 def test_five_particle_overlapping_frame():
     system = presets.bubble_tank()
     shape = (220, 260)
