@@ -1,10 +1,11 @@
 """Paper table 2 protocol: dense frames of 20 particles, FFT+BB against the frame inverse problem.
 
 Usage: python bench/table2.py [--frames 10] [--workers 2] [--noise-var 0.1] [--shape 560 560]
-[--settings '{"polish": false}'] [--out-dir bench/results]
+[--brightness physical|equal] [--settings '{"polish": false}'] [--out-dir bench/results]
 
 Frames from ``ipicl.synth.dense_frame`` (bubble preset, 20 particles, d in [20, 300] um, z in
-[1, 8] mm, source density about 0.27, noise of ``synth.add_noise``). Boxes: ground truth plus
+[1, 8] mm, source density about 0.27, noise of ``synth.add_noise``; ``--brightness equal``
+scales every PI to the same peak, see ``synth.dense_frame``). Boxes: ground truth plus
 errors uniform in +-1 px (centre and diameter), the same draws times 5 for +-5 px; FFT+BB uses the
 +-1 px boxes. Reported: median |error| of x, y, z, d, d outliers (> 10 um), improvement factors,
 wall time per frame (one core per worker), and the error against cumulative IoA (fig. 18).
@@ -40,11 +41,11 @@ PAPER = {"FFT+BB (+-1 px)": "(6.45, 6.45), 81.4, 34.4, 25 outliers",
 SHAPE = (560, 560)
 
 
-def make_frame(system, n, shape, seed, noise_var):
+def make_frame(system, n, shape, seed, noise_var, brightness="physical"):
     """The benchmark's frame for ``seed``; the plots re-render frames with this very call."""
     from ipicl import synth
 
-    return synth.dense_frame(system, n=n, shape=shape, seed=seed, noise_var=noise_var)
+    return synth.dense_frame(system, n=n, shape=shape, seed=seed, noise_var=noise_var, brightness=brightness)
 
 
 def box_errors(seed, n):
@@ -62,12 +63,12 @@ def truth_boxes(system, truth, shape, err, scale):
 
 
 def run_frame(args):
-    seed, noise_var, n, shape, settings = args
+    seed, noise_var, n, shape, settings, brightness = args
     import ipicl
     from ipicl import presets, synth
 
     system = presets.bubble_tank()
-    img, truth = make_frame(system, n, shape, seed, noise_var)
+    img, truth = make_frame(system, n, shape, seed, noise_var, brightness)
     err = box_errors(seed, n)
     out = dict(truth=np.c_[truth.x, truth.y, truth.z, truth.d], ioa=synth.cumulative_ioa(system, truth, shape),
                density=synth.source_density(system, truth, shape), status={})
@@ -95,16 +96,16 @@ def write_particles(path, jobs, frames):
     cols = ["seed", "particle", "x", "y", "z", "d", "ioa", "fft_d"]
     for tag in ("inv1", "inv5"):
         cols += [f"{tag}_{k}" for k in ("x", "y", "z", "d", "status")]
-    cols += ["density", "rows", "cols", "noise_var"]
+    cols += ["density", "rows", "cols", "noise_var", "brightness"]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
-        for (seed, noise_var, _, shape, _), f in zip(jobs, frames):
+        for (seed, noise_var, _, shape, _, brightness), f in zip(jobs, frames):
             for i, t in enumerate(f["truth"]):
                 row = [seed, i, *(f"{v:.9g}" for v in t), f"{f['ioa'][i]:.6g}", f"{f['FFT+BB (+-1 px)'][0][i, 3]:.9g}"]
                 for label in ("InvP (+-1 px)", "InvP (+-5 px)"):
                     row += [f"{v:.9g}" for v in f[label][0][i]] + [f["status"][label][i]]
-                row += [f"{f['density']:.6g}", shape[0], shape[1], noise_var]
+                row += [f"{f['density']:.6g}", shape[0], shape[1], noise_var, brightness]
                 w.writerow(row)
 
 
@@ -116,12 +117,15 @@ def main():
     parser.add_argument("--noise-var", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=700)
     parser.add_argument("--shape", type=int, nargs=2, default=SHAPE, metavar=("ROWS", "COLS"))
+    parser.add_argument("--brightness", choices=("physical", "equal"), default="physical",
+                        help="PI brightness of the synthetic frames (synth.dense_frame)")
     parser.add_argument("--settings", type=json.loads, default={}, help="JSON object of ipicl.fit_frame keywords")
     parser.add_argument("--out-dir", default=str(ROOT / "bench" / "results"))
     args = parser.parse_args()
     shape = tuple(args.shape)
     t0 = time.perf_counter()
-    jobs = [(args.seed + 10 * i, args.noise_var, args.particles, shape, args.settings) for i in range(args.frames)]
+    jobs = [(args.seed + 10 * i, args.noise_var, args.particles, shape, args.settings, args.brightness)
+            for i in range(args.frames)]
     with ProcessPoolExecutor(args.workers) as ex:
         frames = list(ex.map(run_frame, jobs))
     elapsed = time.perf_counter() - t0
@@ -137,7 +141,8 @@ def main():
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
         f"total {elapsed / 60:.1f} min",
         f"- {args.frames} frames x {args.particles} particles, {shape[1]} x {shape[0]} px, source density "
-        f"{np.mean([f['density'] for f in frames]):.2f} (mean), noise variance {args.noise_var}",
+        f"{np.mean([f['density'] for f in frames]):.2f} (mean), noise variance {args.noise_var}, "
+        f"PI brightness {args.brightness}",
         f"- fit_frame settings: `{json.dumps(args.settings)}`",
         "",
         "| method | x (um) | y (um) | z (um) | d (um) | d outliers | s / frame | paper |",

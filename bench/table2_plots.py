@@ -40,7 +40,8 @@ def read_particles(path):
     cols = {}
     for key in rows[0]:
         vals = [r[key] for r in rows]
-        cols[key] = np.array(vals) if key.endswith("status") else np.array(vals, dtype=float)
+        text = key.endswith("status") or key == "brightness"
+        cols[key] = np.array(vals) if text else np.array(vals, dtype=float)
     return cols
 
 
@@ -99,7 +100,9 @@ def fig19(p, path, plt):
     for ax_row, seed in zip(axes, chosen):
         sel = p["seed"] == seed
         shape = (int(p["rows"][sel][0]), int(p["cols"][sel][0]))
-        img, truth = table2.make_frame(system, int(sel.sum()), shape, int(seed), float(p["noise_var"][sel][0]))
+        brightness = str(p["brightness"][sel][0]) if "brightness" in p else "physical"
+        img, truth = table2.make_frame(system, int(sel.sum()), shape, int(seed), float(p["noise_var"][sel][0]),
+                                       brightness)
         if not np.allclose(np.c_[truth.x, truth.y, truth.z, truth.d], np.c_[p["x"][sel], p["y"][sel], p["z"][sel], p["d"][sel]],
                            rtol=1e-6, atol=1e-12):
             raise ValueError(f"frame {int(seed)} re-renders other particles than the CSV holds: ipicl.synth changed")

@@ -101,6 +101,13 @@ class FitSettings:
         aperture centre, ``system.to_pixels(x, y, z)``), or the centre of the brightest glare
         point's disc, which is what a detector finds on a double-disc PI (``ipicl.detect``). The
         two differ by ``w d / 2`` in x, up to ~15 px for a 300 um bubble.
+    free_amplitude : bool
+        In a frame, fit each particle's brightness relative to the modelled one (the scattering
+        model's d and z dependence) instead of trusting it: for laser-sheet profiles,
+        polarisation and absorption the model does not know. It costs the brightness as a clue
+        to d and z. A lone particle's brightness is the frame gain either way.
+    amplitude_range : (float, float)
+        Bounds of that relative amplitude (field, not intensity), low <= 1 <= high.
     """
 
     d_range: tuple = (20e-6, 300e-6)
@@ -129,6 +136,8 @@ class FitSettings:
     terms: int = 10
     seed: int = 0
     box_reference: str = "particle"
+    free_amplitude: bool = False
+    amplitude_range: tuple = (1e-2, 1e2)
 
     def __post_init__(self):
         lo, hi = self.d_range
@@ -138,6 +147,9 @@ class FitSettings:
             raise ValueError(f"local_algorithm must be one of {LOCAL_ALGORITHMS}, got {self.local_algorithm!r}")
         if self.observable not in ("intensity", "modulus"):
             raise ValueError(f"observable must be 'intensity' or 'modulus', got {self.observable!r}")
+        lo, hi = self.amplitude_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= 1 <= hi):
+            raise ValueError(f"amplitude_range must be (low, high) with 0 < low <= 1 <= high, got {self.amplitude_range!r}")
         if self.box_reference not in ("particle", "brightest"):
             raise ValueError(f"box_reference must be 'particle' or 'brightest', got {self.box_reference!r}")
         if self.polish_functional not in ("residual", "ssim"):
@@ -275,15 +287,19 @@ class _Problem:
             raise ValueError("the image is constant inside the box: nothing to fit")
         self.obs_spec = mismatch.spectrum(self.obs, st.pad)
         target = self.obs ** 2 if st.observable == "modulus" else self.obs
+        # centred targets of the closed-form fits: intensity-like and modulus-like images
         self._phase_target = (target - target.mean()).ravel()
+        self._obs_target = (self.obs - self.obs.mean()).ravel()
         self.evals = 0
 
-    def _render(self, p, mode, psi=None):
+    def _render(self, p, mode, psi=None, amplitude=1.0):
         """Snippet of the frame model with this particle at p and the background (other particles).
 
-        With a background, ``"intensity"`` is ``|exp(i psi) f + B|^2``, ``f`` the particle's field
-        without its piston phase, at the given ``psi`` (rad) or else at the one that fits the
-        observed snippet best (:meth:`cross_phase`).
+        With a background, ``"intensity"`` is ``|A exp(i psi) f + B|^2``, ``f`` the particle's
+        field without its piston phase, at the given ``psi`` (rad) and amplitude ``A`` or else at
+        the ones that fit the observed snippet best (:meth:`coupling`); ``A`` is 1 (the
+        modelled brightness) unless ``free_amplitude``, which also fits the particle's share of
+        the fringe-free and own-fringe images.
         """
         x, y, z, d = p
         self.evals += 1
@@ -291,57 +307,91 @@ class _Problem:
                   queue=self.st.queue, terms=self.st.terms)
         part = Particles(x, y, z, d)
         bg = self.background
+        free = bg is not None and self.st.free_amplitude
         if mode == "own":
             # each particle's own fringes, no cross-interference between particles (see p_dia)
             img = render(self.system, part, self.shape, mode="intensity", **kw)
             if bg is not None:
-                img = img + bg.own
+                img = (self._share(img, bg.own, self._phase_target, 2) if free else 1.0) * img + bg.own
             return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
             f = render(self.system, part, self.shape, mode="field", **kw) * np.exp(-1j * piston_phase(self.system, x, z))
-            if psi is None:
-                psi = self._fit_phase(f)
-            self.last_phase = psi
-            g = np.exp(1j * psi) * f + bg.field
+            beta = self._fit_coupling(f) if psi is None else amplitude * np.exp(1j * psi)
+            self.last_coupling = beta
+            g = beta * f + bg.field
             img = g.real ** 2 + g.imag ** 2
         else:
             img = render(self.system, part, self.shape, mode=mode, **kw)
             if bg is not None:
+                if free:
+                    power = 2 if mode == "incoherent_intensity" else 1
+                    img = self._share(img, bg.incoherent, self._phase_target if power == 2 else self._obs_target,
+                                      power) * img
                 img = img + bg.incoherent
         if self.st.observable == "modulus" and mode == "intensity":
             return np.sqrt(img)
         return img
 
-    def _fit_phase(self, f):
-        """Phase psi of the particle's field against the background's that fits the snippet best.
-
-        ``|exp(i psi) f + B|^2 = |f|^2 + |B|^2 + 2 cos(psi) Re(f B*) - 2 sin(psi) Im(f B*)`` is
-        linear in (cos psi, sin psi): least squares with gain and offset, then psi = atan2.
-        """
-        bg = self.background
-        cross = f * np.conj(bg.field)
-        cols = np.stack([(f.real ** 2 + f.imag ** 2 + bg.power).ravel(), 2 * cross.real.ravel(),
-                         -2 * cross.imag.ravel()])
-        cols -= cols.mean(axis=1, keepdims=True)
+    @staticmethod
+    def _lstsq(cols, target):
+        """Least-squares coefficients of centred ``cols`` (K, P) for the centred ``target`` (P,)."""
+        cols = cols - cols.mean(axis=1, keepdims=True)
         gram = cols @ cols.T
         scale = np.sqrt(np.diag(gram))
         scale[scale == 0] = 1.0
-        rhs = cols @ self._phase_target / scale
-        coef = np.linalg.lstsq(gram / np.outer(scale, scale), rhs, rcond=1e-12)[0] / scale
-        return float(np.arctan2(coef[2], coef[1])) if (coef[1] or coef[2]) else 0.0
+        rhs = cols @ target / scale
+        return np.linalg.lstsq(gram / np.outer(scale, scale), rhs, rcond=1e-12)[0] / scale
 
-    def cross_phase(self, p):
-        """Phase (rad) of the particle's piston-free field relative to the background's, at p.
+    def _share(self, own, background, target, power):
+        """Scale of the particle's image against the background's that fits the snippet best.
+
+        The scale is the amplitude to ``power`` (2 for intensities, 1 for moduli), bounded by
+        ``amplitude_range``; 1 where the background does not constrain it.
+        """
+        lo, hi = self.st.amplitude_range
+        c = self._lstsq(np.stack([own.ravel(), background.ravel()]), target)
+        if not c[1] > 0:
+            return 1.0
+        return float(np.clip(c[0] / c[1], lo ** power, hi ** power))
+
+    def _fit_coupling(self, f):
+        """Complex factor (amplitude and phase psi) of the particle's field that fits the snippet best.
+
+        ``|A exp(i psi) f + B|^2 = A^2 |f|^2 + |B|^2 + 2 A cos(psi) Re(f B*) - 2 A sin(psi) Im(f B*)``
+        is linear in (A^2, A cos psi, A sin psi) with the gain and offset: least squares, then
+        psi = atan2 and, for ``free_amplitude``, A^2 from the ratio of the first two coefficients
+        (A = 1 otherwise).
+        """
+        bg = self.background
+        cross = f * np.conj(bg.field)
+        own = (f.real ** 2 + f.imag ** 2).ravel()
+        if self.st.free_amplitude:
+            c = self._lstsq(np.stack([own, bg.power.ravel(), 2 * cross.real.ravel(), -2 * cross.imag.ravel()]),
+                            self._phase_target)
+            psi = float(np.arctan2(c[3], c[2])) if (c[2] or c[3]) else 0.0
+            if not c[1] > 0:
+                return np.exp(1j * psi)
+            lo, hi = self.st.amplitude_range
+            amp2 = c[0] / c[1] if c[0] > 0 else (c[2] ** 2 + c[3] ** 2) / c[1] ** 2
+            return float(np.sqrt(np.clip(amp2, lo ** 2, hi ** 2))) * np.exp(1j * psi)
+        c = self._lstsq(np.stack([own + bg.power.ravel(), 2 * cross.real.ravel(), -2 * cross.imag.ravel()]),
+                        self._phase_target)
+        return np.exp(1j * float(np.arctan2(c[2], c[1]))) if (c[1] or c[2]) else 1.0 + 0j
+
+    def coupling(self, p):
+        """Amplitude and phase (rad) of the particle's piston-free field against the background's, at p.
 
         The phase between two particles' fields is ``k n`` times the difference of their optical
         paths, which changes by 2 pi per 0.4 um of z or x: far below what the PI's size and
         position resolve. So it is not taken from (x, z) but fitted, in closed form, as a
-        nuisance parameter (:meth:`_fit_phase`); 0 without a background.
+        nuisance parameter (:meth:`_fit_coupling`), with the amplitude where it is free.
+        (1, 0) without a background.
         """
         if self.background is None:
-            return 0.0
+            return 1.0, 0.0
         self._render(p, "intensity")
-        return self.last_phase
+        beta = complex(self.last_coupling)
+        return abs(beta), float(np.angle(beta))
 
     def p_pos(self, p):
         mode = "incoherent_intensity" if self.st.observable == "intensity" else "incoherent_modulus"

@@ -83,13 +83,13 @@ class _Background:
     own: np.ndarray
 
 
-def _background(system, shape, window, others, st, phases=None):
+def _background(system, shape, window, others, st, phases=None, amplitudes=None):
     """Cached images of ``others`` on ``window``; None when no footprint reaches the window.
 
     Each particle's field enters with its piston phase (``fit.piston_phase``) replaced by its
-    entry of ``phases`` (rad; default: the piston itself, i.e. the field as rendered). The glare
-    points are computed once and only the emitters whose footprint reaches the window are
-    rendered.
+    entry of ``phases`` (rad; default: the piston itself, i.e. the field as rendered) and scaled
+    by its entry of ``amplitudes`` (default 1). The glare points are computed once and only the
+    emitters whose footprint reaches the window are rendered.
     """
     em = others.emitters(system)
     col, row, rc, rr = footprints(system, em, shape)
@@ -97,7 +97,10 @@ def _background(system, shape, window, others, st, phases=None):
     reach = (col + rc >= c0) & (col - rc <= c0 + nc - 1) & (row + rr >= r0) & (row - rr <= r0 + nr - 1)
     if not reach.any():
         return None
-    em = Emitters(em.x[reach], em.y[reach], em.z[reach], em.amplitude[reach], em.group[reach])
+    amp = em.amplitude[reach]
+    if amplitudes is not None:
+        amp = amp * np.asarray(amplitudes, float)[em.group[reach]]
+    em = Emitters(em.x[reach], em.y[reach], em.z[reach], amp, em.group[reach])
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
     own = field = 0
@@ -132,6 +135,9 @@ class FrameFit:
         Wall time of the frame.
     timings : dict
         Seconds per sweep and per cluster.
+    amplitude : ndarray of shape (N,)
+        Fitted field amplitude of each particle relative to the modelled one (1 unless
+        ``free_amplitude``; relative to the others of its cluster; nan where it failed).
     """
 
     particles: Particles
@@ -141,6 +147,7 @@ class FrameFit:
     clusters: list
     seconds: float
     timings: dict
+    amplitude: np.ndarray = None
 
 
 def _brightness(image, box):
@@ -152,11 +159,11 @@ def _brightness(image, box):
     return float(patch.mean()) if patch.size else 0.0
 
 
-def _joint_polish(img, system, boxes, cluster, est, phases, st, u, budget):
+def _joint_polish(img, system, boxes, cluster, est, coupling, st, u, budget):
     """Refine all particles of a cluster together on the residual of their common window.
 
-    Each particle's field enters with its fitted phase (``phases``, rad) in place of its piston
-    phase, held fixed. Returns the new estimates (rows of x, y, z, d for ``cluster``) or None
+    Each particle's field enters with its fitted amplitude and phase (``coupling``: complex) in
+    place of its piston phase, held fixed. Returns the new estimates (rows of x, y, z, d for ``cluster``) or None
     when the joint fit does not lower the residual.
     """
     probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
@@ -175,14 +182,14 @@ def _joint_polish(img, system, boxes, cluster, est, phases, st, u, budget):
     start = np.clip(start, lower, upper)
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
 
-    psi = np.array([phases[i] for i in cluster])
+    beta = np.array([coupling[i] for i in cluster])
 
     def fun(v):
         q = v.reshape(-1, 4)
         f = 0
         for k, (x, y, z, d) in enumerate(q):
-            f = f + render(system, Particles(x, y, z, d), img.shape, mode="field", **kw) * np.exp(
-                1j * (psi[k] - piston_phase(system, x, z)))
+            f = f + render(system, Particles(x, y, z, d), img.shape, mode="field", **kw) * (
+                beta[k] * np.exp(-1j * piston_phase(system, x, z)))
         sim = f.real ** 2 + f.imag ** 2
         return mismatch.residual_mismatch(np.sqrt(sim) if st.observable == "modulus" else sim, obs)
 
@@ -252,8 +259,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     fits = [None] * len(boxes)
     est = [None] * len(boxes)
-    # phase of each particle's field in place of its piston (fit.piston_phase): fitted, not computed
-    phases = [0.0] * len(boxes)
+    # amplitude and phase of each particle's field in place of its piston (fit.piston_phase):
+    # fitted, not computed
+    coupling = np.ones(len(boxes), complex)
     timings = {"clusters": []}
     for cluster in clusters:
         tc = time.perf_counter()
@@ -264,8 +272,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             bg = None
             if others:
                 sel = np.array([est[j] for j in others])
+                c = coupling[others]
                 bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
-                                 [phases[j] for j in others])
+                                 np.angle(c), np.abs(c))
             return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
 
         # a lone particle's problem does not change from sweep to sweep: one is enough
@@ -284,11 +293,12 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                     fits[i] = fit
                     est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
                     if fit.status != "failed":
-                        phases[i] = prob.cross_phase(est[i])
+                        amp, phase = prob.coupling(est[i])
+                        coupling[i] = amp * np.exp(1j * phase)
         live = [i for i in cluster if est[i] is not None and fits[i].status != "failed"]
         if st.polish and 2 <= len(live) <= joint_max:
             tj = time.perf_counter()
-            joint = _joint_polish(img, system, boxes, live, est, phases, st, u, min(60 * len(live), 600))
+            joint = _joint_polish(img, system, boxes, live, est, coupling, st, u, min(60 * len(live), 600))
             if joint is not None:
                 for i, q in zip(live, joint):
                     est[i] = q
@@ -298,7 +308,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                     prob = problem(i)
                     prob.evals = old.evaluations
                     fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
-                    phases[i] = prob.cross_phase(est[i])
+                    amp, phase = prob.coupling(est[i])
+                    coupling[i] = amp * np.exp(1j * phase)
         timings["clusters"].append(time.perf_counter() - tc)
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):
@@ -314,4 +325,5 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             f.status = "failed"
     unc = {k: np.array([f.uncertainty.get(k, np.nan) for f in fits]) for k in "xyzd"}
     parts = Particles(xyzd[:, 0], xyzd[:, 1], xyzd[:, 2], xyzd[:, 3])
-    return FrameFit(parts, [f.status for f in fits], unc, fits, clusters, time.perf_counter() - t0, timings)
+    amplitude = np.where([f.status == "failed" for f in fits], np.nan, np.abs(coupling))
+    return FrameFit(parts, [f.status for f in fits], unc, fits, clusters, time.perf_counter() - t0, timings, amplitude)

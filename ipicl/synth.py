@@ -9,7 +9,7 @@ the brightest pixel), so ``noise_var`` is a parameter everywhere.
 
 import numpy as np
 
-from .scene import Particles
+from .scene import Emitters, Particles
 
 __all__ = ["add_noise", "random_particles", "dense_frame", "cumulative_ioa", "source_density", "pi_masks",
            "write_truth"]
@@ -100,7 +100,8 @@ def source_density(system, particles, shape):
 
 
 def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=(1e-3, 8e-3),
-                d_range=(20e-6, 300e-6), noise_var=0.1, noise_mean=0.1, overlap=True, max_tries=100000):
+                d_range=(20e-6, 300e-6), noise_var=0.1, noise_mean=0.1, overlap=True, brightness="physical",
+                max_tries=100000):
     """A random frame of many particles with its ground truth.
 
     Particles are drawn uniformly in z and d and so that their whole PI lies in the frame, until
@@ -124,6 +125,12 @@ def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=
         Noise of :func:`add_noise` (variance 0 for a noise-free, still normalised, frame).
     overlap : bool
         Allow PIs to overlap.
+    brightness : {"physical", "equal"}
+        ``"physical"``: each PI as bright as the scattering model makes it (intensity ~ d^2 /
+        z^2, a range of 1e3 and more over the default ranges, so the noise, relative to the
+        brightest PI, buries the dimmest); ``"equal"``: every particle's glare points scaled so
+        that its PI alone peaks at the same intensity, as each single PI of the paper's
+        table-1 protocol is normalised. Fitting such a frame needs ``free_amplitude=True``.
 
     Returns
     -------
@@ -146,6 +153,8 @@ def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if density is not None and not 0 < density < 5:
         raise ValueError(f"density must be in (0, 5), got {density!r}")
+    if brightness not in ("physical", "equal"):
+        raise ValueError(f"brightness must be 'physical' or 'equal', got {brightness!r}")
     rng = np.random.default_rng(seed)
     rows, cols = system._frame_shape(shape)
     xs, ys, zs, ds, discs = [], [], [], [], []
@@ -172,7 +181,12 @@ def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=
     else:
         raise ValueError("could not place the requested particles: lower n or density, or allow overlap")
     truth = Particles(np.array(xs), np.array(ys), np.array(zs), np.array(ds))
-    clean = render(system, truth, (rows, cols), backend="numpy")
+    scene = truth
+    if brightness == "equal":
+        em = truth.emitters(system)
+        peak = np.array([render(system, em, (rows, cols), backend="numpy", groups=[i]).max() for i in range(len(truth))])
+        scene = Emitters(em.x, em.y, em.z, em.amplitude / np.sqrt(peak)[em.group], em.group)
+    clean = render(system, scene, (rows, cols), backend="numpy")
     return add_noise(clean, rng, mean=noise_mean, var=noise_var), truth
 
 

@@ -31,7 +31,8 @@ def test_cached_background_equals_full_rerender():
     assert np.linalg.norm(cached - full) <= 1e-6 * np.linalg.norm(full)
     # the phase between the particle and the others is fitted to the snippet: on this noise-free
     # frame it is the true one
-    fitted = prob.cross_phase(p)
+    amp, fitted = prob.coupling(p)
+    assert abs(amp - 1.0) < 1e-12  # not free by default
     assert abs(np.angle(np.exp(1j * (fitted - true_phase)))) < 0.05
     cached_inc = prob._render(p, "incoherent_intensity")
     full_inc = ipicl.render(system, truth, shape, window=window, backend="numpy", mode="incoherent_intensity")
@@ -108,3 +109,40 @@ def test_dense_frame_reproducible_and_density():
     assert np.all(synth.cumulative_ioa(system, tn, (400, 400)) == 0)
     with pytest.raises(ValueError, match="exactly one"):
         synth.dense_frame(system, n=3, density=0.2)
+
+
+def test_equal_brightness_frame_has_equal_peaks():
+    system = presets.bubble_tank()
+    shape = (400, 400)
+    img, truth = synth.dense_frame(system, n=4, shape=shape, seed=1, overlap=False, noise_var=0.0, noise_mean=0.0,
+                                   brightness="equal")
+    col, row = system.to_pixels(truth.x, truth.y, truth.z, shape)
+    r = 0.5 * np.atleast_1d(system.d_pi(truth.z)) / system.pixel_pitch
+    rows, cols = np.indices(shape)
+    peaks = [img[np.hypot(cols - c, rows - q) < 1.3 * s].max() for c, q, s in zip(col, row, r)]
+    assert np.allclose(peaks, 1.0, atol=1e-9)
+    with pytest.raises(ValueError, match="brightness"):
+        synth.dense_frame(system, n=2, brightness="bright")
+
+
+def test_free_amplitude_fits_an_equal_brightness_overlap():
+    system = presets.bubble_tank()
+    shape = (180, 220)
+    img, truth = synth.dense_frame(system, n=3, shape=shape, seed=4, noise_var=0.0, brightness="equal",
+                                   z_range=(3e-3, 5e-3), d_range=(40e-6, 200e-6))
+    assert np.count_nonzero(synth.cumulative_ioa(system, truth, shape) > 0.05) >= 2  # the PIs overlap
+    em = truth.emitters(system)
+    true_amp = [1 / np.sqrt(ipicl.render(system, em, shape, backend="numpy", groups=[i]).max()) for i in range(3)]
+    boxes = true_boxes(system, truth, shape, np.random.default_rng(5), err=1.0)
+    res = ipicl.fit_frame(img, system, boxes, free_amplitude=True, sweeps=2)
+    assert np.all(np.abs(res.particles.d - truth.d) < 1e-6)
+    assert np.all(np.abs(res.particles.z - truth.z) < system.dz_per_pixel(truth.z))
+    ratio = res.amplitude / np.array(true_amp)
+    assert np.all(np.abs(ratio / ratio[0] - 1) < 0.05)
+
+
+def test_bad_amplitude_range():
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    with pytest.raises(ValueError, match="amplitude_range"):
+        ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], amplitude_range=(2.0, 5.0))
