@@ -305,6 +305,19 @@ class OpticalSystem:
         z = self._check_z(z)
         return self._b_focus + z / self.n_medium
 
+    def _paraxial(self, z):
+        """``B_1(z)`` and ``B_tot(z)`` in x and y from one validation of z (the renderer's hot path).
+
+        ``M1 = thin_lens(f) @ propagation(B_1) = [[1, B_1], [-1/f, 1 - B_1/f]]``, so ``A_1 = 1``
+        and ``B_tot = B_1 + s (1 - B_1 / f)`` with ``s`` the sensor distance: the closed forms of
+        :meth:`m1` and :meth:`b_tot`.
+        """
+        z = self._check_z(z)
+        b1 = self._b_focus + z / self.n_medium
+        s = self.sensor_distance
+        fx, fy = self.focal_lengths
+        return b1, b1 + s * (1.0 - b1 / fx), b1 + s * (1.0 - b1 / fy)
+
     def m1(self, z, axis="x"):
         """Particle plane to aperture/lens plane, lens included: ``M_lens @ M_propagation``.
 

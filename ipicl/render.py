@@ -106,13 +106,16 @@ def footprints(system, emitters, shape=None, footprint=1.25, margin=8.0):
     -------
     col, row, radius_col, radius_row : ndarray of shape (E,), pixels
     """
-    z = emitters.z
-    b1 = system.b1(z)
+    b1, btx, bty = system._paraxial(emitters.z)
     a = 0.5 * system.aperture_diameter
     extra = margin * system.wavelength * system.sensor_distance / system.aperture_diameter + system.pixel_pitch
-    col, row = system.to_pixels(emitters.x, emitters.y, z, shape)
-    rc = (footprint * a * np.abs(system.b_tot(z, "x")) / b1 + extra) / system.pixel_pitch
-    rr = (footprint * a * np.abs(system.b_tot(z, "y")) / b1 + extra) / system.pixel_pitch
+    # system.to_pixels, with B_1 already at hand
+    c0, r0 = system.axis_pixel(shape)
+    scale = system.sensor_sign() * system.sensor_distance / system.pixel_pitch / b1
+    col = c0 - scale * emitters.x
+    row = r0 - scale * emitters.y
+    rc = (footprint * a * np.abs(btx) / b1 + extra) / system.pixel_pitch
+    rr = (footprint * a * np.abs(bty) / b1 + extra) / system.pixel_pitch
     return col, row, rc, rr
 
 
@@ -141,12 +144,9 @@ class _Geometry:
         A, B = gaussian_expansion(terms)
         x1, y1, z = em.x[keep], em.y[keep], em.z[keep]
         b2 = system.sensor_distance
-        b1 = system.b1(z)
-        m1x, m1y = system.m1(z, "x"), system.m1(z, "y")
-        btx, bty = system.b_tot(z, "x"), system.b_tot(z, "y")
-        phase = np.mod(k * system.n_medium * z
-                       + 0.5 * k * (m1x[..., 0, 0] * x1 ** 2 + m1y[..., 0, 0] * y1 ** 2) / b1,
-                       2 * np.pi)
+        # A_1 = 1 for the thin lens (OpticalSystem._paraxial)
+        b1, btx, bty = system._paraxial(z)
+        phase = np.mod(k * system.n_medium * z + 0.5 * k * (x1 ** 2 + y1 ** 2) / b1, 2 * np.pi)
         pref = -em.amplitude[keep] * np.exp(1j * phase) * system.pixel_pitch / (lam ** 2 * b1 * b2)
         ax = B[None, :] / a2 - 0.5j * k * (btx / (b1 * b2))[:, None]
         ay = B[None, :] / a2 - 0.5j * k * (bty / (b1 * b2))[:, None]

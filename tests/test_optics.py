@@ -147,3 +147,13 @@ def test_bad_layer_and_z():
     with pytest.raises(ValueError, match="side"):
         s.z_from_d_pi(1e-4, side=0)
     assert isinstance(dataclasses.replace(s, pixel_pitch=3e-6), OpticalSystem)
+
+
+@pytest.mark.parametrize("system", [presets.bubble_tank(), presets.single_lens(focal_length=(0.105, 0.106))])
+def test_paraxial_closed_form_matches_matrices(system):
+    z = np.linspace(-0.5e-3, 9e-3, 7)
+    b1, btx, bty = system._paraxial(z)
+    assert np.allclose(b1, system.b1(z), rtol=1e-14, atol=0)
+    assert np.allclose(btx, system.b_tot(z, "x"), rtol=1e-12, atol=1e-18)
+    assert np.allclose(bty, system.b_tot(z, "y"), rtol=1e-12, atol=1e-18)
+    assert np.allclose(system.m1(z, "x")[..., 0, 0], 1.0, rtol=0, atol=1e-15)
