@@ -342,6 +342,8 @@ def cmd_fit(args):
             settings[name] = getattr(args, name)
     if args.no_polish:
         settings["polish"] = False
+    if args.free_amplitude:
+        settings["free_amplitude"] = True
     settings.update(_parse_set(args.set))
     detection = {}
     if args.z_range_mm:
@@ -568,6 +570,9 @@ errors of --box-error-px, standing in for a detector).""")
                    help="diameter search interval (um, default 20 300)")
     g.add_argument("--sweeps", type=int, default=3, metavar="N", help="passes over each overlap cluster (default %(default)s)")
     g.add_argument("--no-polish", action="store_true", help="skip the final stage (faster, less accurate)")
+    g.add_argument("--free-amplitude", action="store_true",
+                   help="fit each PI's brightness instead of trusting the scattering model's (laser-sheet "
+                        "profile, polarisation, absorption; docs/dense_frames.md)")
     g.add_argument("--ensemble", type=int, metavar="N", help="perturbed restarts of the final stage (default 0); with the default residual polish "
                    "they are extra starts, the uncertainties come from the likelihood")
     g.add_argument("--side", type=int, choices=(1, -1), help="side of focus: 1 beyond the focal plane (default)")

@@ -229,5 +229,7 @@ def test_fit_set_passes_fit_settings_and_rejects_unknown(tmp_path, capsys, tif_f
     assert main(["fit", *common, "--out", str(tmp_path / "a"), "--set", "grid_steps=30"]) == 0
     info = json.loads((tmp_path / "a" / "run.json").read_text())
     assert info["settings"]["fit"]["grid_steps"] == 30
+    assert main(["fit", *common, "--out", str(tmp_path / "c"), "--free-amplitude"]) == 0
+    assert json.loads((tmp_path / "c" / "run.json").read_text())["settings"]["fit"]["free_amplitude"] is True
     assert main(["fit", *common, "--out", str(tmp_path / "b"), "--set", "gridsteps=30"]) == 1
     assert "gridsteps" in capsys.readouterr().err
