@@ -57,8 +57,22 @@ _RIM_HALF_WIDTH_PX = 1.5
 # Share of angular sectors in which a second-pass circle must be brighter just inside its rim
 # than just outside (noise gives one half on average).
 _STEP_FRACTION = 0.8
+# Level (fraction of the step from outside to inside) at which the intensity crosses a PI's
+# geometric rim: the field is at half its inside value there, the intensity at a quarter.
+_RIM_LEVEL = 0.25
+# Smallest inside-outside step, in units of the outside profile's noise, for the rim to be
+# moved to that level.
+_RIM_CONTRAST = 4.0
+# Significance (in standard errors from the pixel noise) of the step across the rim that a
+# circle needs: in the second pass always, in the first where it fails the sector test.
+_Z_MIN = 5.0
+# Pixel noise, in units of the quantisation noise, above which the frame is smoothed at the
+# edge scale before the closing.
+_NOISY = 2.0
 # Relative step between tried radii in the first (size-finding) pass.
 _COARSE_STEP = 0.06
+# Widest ratio of radii scored with one fringe filling and smoothing scale.
+_BAND_RATIO = 1.6
 # Number of strongest circles whose radii set the frame's dominant PI size.
 _SIZE_SAMPLE = 25
 # Gaussian sigma (pixels) over which the scoring circle is spread across its radius.
@@ -144,8 +158,15 @@ def _quantisation_step(img):
     return float(np.median(np.diff(values)[:64]))
 
 
-def _edge_field(img, fill_px, sigma, floor):
-    """Thinned, clutter-normalised, saturated gradient field (vx, vy) of shape (M, N)."""
+def _edge_field(img, fill_px, sigma, floor, presmooth=False):
+    """Thinned, clutter-normalised, saturated gradient field (vx, vy) of shape (M, N).
+
+    With ``presmooth`` the frame is first smoothed with a Gaussian of the edge scale
+    ``sigma``: the closing, a max-min filter, would otherwise turn pixel noise into bright
+    speckle and a noisy rim into fragments.
+    """
+    if presmooth:
+        img = ndi.gaussian_filter(img, sigma)
     if fill_px >= 1:
         img = ndi.grey_closing(img, footprint=_disk(fill_px))
     gy = ndi.gaussian_filter(img, sigma, order=(1, 0))
@@ -175,8 +196,9 @@ def _disk(radius):
 class _CircleScorer:
     """Mean inward component of an edge field over circles of given radii, for every centre."""
 
-    def __init__(self, vx, vy, pad, norm=1.0):
+    def __init__(self, vx, vy, pad, norm=1.0, out_shape=None):
         self.pad = pad
+        self.out_shape = out_shape or (vx.shape[0] - 2 * pad, vx.shape[1] - 2 * pad)
         self.norm = norm
         m, n = vx.shape
         self.shape = (m, n)
@@ -194,20 +216,20 @@ class _CircleScorer:
     def __call__(self, radius):
         filt = (special.j1(2.0 * np.pi * radius * self.k) * self.blur).astype(np.float32)
         out = sp_fft.irfft2(filt * self.proj, s=self.shape, workers=-1)
-        p = self.pad
-        return (out[p:self.shape[0] - p, p:self.shape[1] - p] / self.norm).astype(np.float32)
+        p, (m, n) = self.pad, self.out_shape
+        return (out[p:p + m, p:p + n] / self.norm).astype(np.float32)
 
     def volume(self, radii):
         return np.stack([self(r) for r in radii])
 
 
-def _calibration(radius, fill_px, sigma):
+def _calibration(radius, fill_px, sigma, presmooth=False):
     """Score of an isolated noise-free disc: the value the scores are divided by."""
     size = int(2 * radius + 8 * sigma + 16)
     yy, xx = np.indices((size, size))
     c = (size - 1) / 2.0
     disc = (((yy - c) ** 2 + (xx - c) ** 2) <= radius ** 2).astype(np.float32)
-    vx, vy = _edge_field(np.pad(disc, 4, mode="edge"), fill_px, sigma, 1e-3)
+    vx, vy = _edge_field(np.pad(disc, 4, mode="edge"), fill_px, sigma, 1e-3, presmooth)
     return float(_CircleScorer(vx, vy, 4)(radius)[int(c), int(c)])
 
 
@@ -218,21 +240,64 @@ def _scales(radius):
     return int(round(radius / 7.5)), max(1.0, radius / 15.0)
 
 
-def _field(img, radii, floor):
+def _pad(img, pad):
+    """``img`` padded by ``pad`` pixels (edge values), and further at the bottom and right to
+    sizes the FFT handles fast."""
+    m, n = img.shape
+    extra = [sp_fft.next_fast_len(k + 2 * pad, real=True) - k - 2 * pad for k in (m, n)]
+    return np.pad(img, ((pad, pad + extra[0]), (pad, pad + extra[1])), mode="edge")
+
+
+def _field(img, radii, floor, presmooth):
     """Padded edge field (vx, vy), the padding and the scorer for radii around median(radii)."""
     fill_px, sigma = _scales(float(np.median(radii)))
     pad = int(max(radii) + 4 * sigma + 2)
-    vx, vy = _edge_field(np.pad(img, pad, mode="edge"), fill_px, sigma, floor)
-    return vx, vy, pad, _calibration(float(np.median(radii)), fill_px, sigma)
+    vx, vy = _edge_field(_pad(img, pad), fill_px, sigma, floor, presmooth)
+    return vx, vy, pad, _calibration(float(np.median(radii)), fill_px, sigma, presmooth)
 
 
-def _score_volume(img, radii, floor):
+def _score_volume(img, radii, floor, presmooth):
     """Scores of shape (len(radii), M, N), with scales set by the median radius."""
-    vx, vy, pad, norm = _field(img, radii, floor)
-    return _CircleScorer(vx, vy, pad, norm).volume(radii)
+    vx, vy, pad, norm = _field(img, radii, floor, presmooth)
+    return _CircleScorer(vx, vy, pad, norm, img.shape).volume(radii)
 
 
-def _dominant_radius(img, lo, hi, threshold, floor):
+class _Bands:
+    """Edge fields and scorers over bands of radii, each with filling and smoothing of its own.
+
+    The radii are split into bands no wider than a factor ``ratio``, so that a wide range
+    of sizes (a thick measurement volume) is searched with the fringe filling and smoothing
+    each size needs; a range within the size prior is one band.
+    """
+
+    def __init__(self, img, radii, floor, ratio, presmooth):
+        self.radii = np.asarray(radii, dtype=float)
+        band = np.zeros(self.radii.size, int)
+        if np.isfinite(ratio):
+            band = np.floor(np.log(self.radii / self.radii[0]) / math.log(ratio) + 1e-9).astype(int)
+        self.groups = [np.nonzero(band == k)[0] for k in np.unique(band)]
+        self.pad = int(self.radii[-1] + 4 * _scales(self.radii[-1])[1] + 2)
+        self.shape = img.shape
+        self.fields = []
+        for g in self.groups:
+            r_ref = float(np.median(self.radii[g]))
+            fill_px, sigma = _scales(r_ref)
+            vx, vy = _edge_field(_pad(img, self.pad), fill_px, sigma, floor(sigma), presmooth)
+            self.fields.append((vx, vy, sigma, _calibration(r_ref, fill_px, sigma, presmooth)))
+
+    def volume(self):
+        """Scores of shape (len(radii), M, N)."""
+        return np.concatenate([
+            _CircleScorer(vx, vy, self.pad, norm, self.shape).volume(self.radii[g])
+            for g, (vx, vy, _, norm) in zip(self.groups, self.fields)])
+
+    def explain(self, boxes):
+        """Cut the rims of ``boxes`` out of every band's edge field."""
+        for vx, vy, sigma, _ in self.fields:
+            _explain(vx, vy, boxes, self.pad, _RIM_HALF_WIDTH_PX + sigma)
+
+
+def _dominant_radius(img, lo, hi, threshold, floor, presmooth):
     """Dominant PI radius (pixels) of the frame, searched over [lo, hi]; None if unclear."""
     n = max(2, int(math.ceil(math.log(hi / lo) / _COARSE_STEP)) + 1)
     radii = np.geomspace(lo, hi, n)
@@ -247,7 +312,7 @@ def _dominant_radius(img, lo, hi, threshold, floor):
         sel = radii[(radii >= a) & (radii < b)]
         if sel.size == 0:
             continue
-        vol = _score_volume(img, sel, floor)
+        vol = _score_volume(img, sel, floor, presmooth)
         idx = vol.argmax(axis=0)
         top = np.take_along_axis(vol, idx[None], axis=0)[0]
         better = top > best_score
@@ -395,40 +460,57 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         # times the filter's white-noise gain 1/(sqrt(8 pi) sigma^2); never exactly zero.
         return max(q / math.sqrt(12.0), 1e-6 * span) / (math.sqrt(8.0 * math.pi) * sigma ** 2)
 
+    # Pixel noise well above the grey-level quantisation: smooth before the closing.
+    noise = max(_pixel_noise(img), q / math.sqrt(12.0))
+    noisy = noise > _NOISY * max(q / math.sqrt(12.0), 1e-6 * span)
     r0 = None
-    if size_spread is not None and hi > lo * (1 + size_spread) ** 2:
+    # A depth range given through the system is the size prior: PIs may have any radius in
+    # it (a thick volume gives a wide spread of sizes), so it is not narrowed further.
+    from_system = system is not None and (min_radius_px is None or max_radius_px is None)
+    if (size_spread is not None and not from_system
+            and hi > lo * (1 + size_spread) ** 2):
         # The size only needs the clearest PIs: find it on a frame binned to keep the
         # smallest radius at >= 4 pixels, which is several times faster.
         f = int(min(4, max(1, lo // 4)))
         m_f, n_f = img.shape[0] // f * f, img.shape[1] // f * f
         binned = img[:m_f, :n_f].reshape(m_f // f, f, n_f // f, f).mean(axis=(1, 3))
-        r0 = _dominant_radius(binned, lo / f, hi / f, threshold, floor(_scales(lo / f)[1]) / f)
+        r0 = _dominant_radius(binned, lo / f, hi / f, threshold, floor(_scales(lo / f)[1]) / f,
+                              noisy)
         r0 = None if r0 is None else r0 * f
     if r0 is not None:
         lo, hi = max(lo, r0 / (1 + size_spread)), min(hi, r0 * (1 + size_spread))
     # Radius steps of at most one pixel: finer than the ring width, so no circle falls between.
     radii = np.linspace(lo, hi, max(3, int(math.ceil(hi - lo)) + 1))
+    # A system's depth range may span sizes that need different fringe filling and smoothing;
+    # otherwise one scale, set by the median radius, serves the whole (narrow) range.
+    bands = _Bands(img, radii, floor, _BAND_RATIO if from_system else np.inf, noisy)
+    vol = bands.volume()
     r_ref = float(np.median(radii))
-    vx, vy, pad, norm = _field(img, radii, floor(_scales(r_ref)[1]))
-    vol = _CircleScorer(vx, vy, pad, norm).volume(radii)
     min_dist = max(1, int(round(min_separation * r_ref)))
     boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, threshold), min_dist,
                     threshold, false_rate, edge_tolerance, [])
+    # Intensity check of the first pass: a PI is brighter just inside its rim than just
+    # outside in most directions (sector test), or its step across the rim stands out of the
+    # pixel noise. A circle that does neither is made of noise or of other PIs' edges.
+    smooth = ndi.gaussian_filter(img, 1.0)
+    boxes = [b for b in boxes if _step_fraction(smooth, b) >= _STEP_FRACTION
+             or _step_z(img, b, noise) >= _Z_MIN]
     if research is not None and boxes:
         # Explain and re-search: the rims of the PIs found so far account for the strongest
         # edges; without them, circles made of their arcs vanish, and a dim PI beside or under
         # them is left with its own rim only. The lower threshold lets in noise circles as
         # well, which the intensity step across the rim (wider than the edge field's thin
         # ridge) sorts out, in place of the mirror test, which is pessimistic at that level.
-        _explain(vx, vy, boxes, pad, _RIM_HALF_WIDTH_PX + _scales(r_ref)[1])
-        vol = _CircleScorer(vx, vy, pad, norm).volume(radii)
+        bands.explain(boxes)
+        vol = bands.volume()
         low = research * threshold
         n_first = len(boxes)
         boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, low), min_dist, low,
                         None, edge_tolerance, boxes)
-        smooth = ndi.gaussian_filter(img, 1.0)
         boxes = boxes[:n_first] + [b for b in boxes[n_first:]
-                                   if _step_fraction(smooth, b) >= _STEP_FRACTION]
+                                   if _step_fraction(smooth, b) >= _STEP_FRACTION
+                                   and _step_z(img, b, noise) >= _Z_MIN]
+    boxes = [_rim_radius(smooth, b) for b in boxes]
     return boxes
 
 
@@ -449,6 +531,82 @@ def _step_fraction(img, box, sectors=32):
                                 order=1, mode="nearest")
         return v.reshape(6, sectors, 3).mean(axis=(0, 2))
     return float(np.mean(band(0.7, 0.95) > band(1.05, 1.3)))
+
+
+def _pixel_noise(img):
+    """Robust standard deviation of the pixel noise, from differences of neighbouring pixels."""
+    d = np.diff(img, axis=1).ravel()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
+
+
+def _step_z(img, box, noise, sectors=16):
+    """Median over sectors of (mean over 0.6-0.9 radii - mean over 1.1-1.4 radii), in units
+    of its standard error from the pixel noise.
+
+    The median over angular sectors ignores sectors where a brighter neighbour lights the
+    outside band (fewer than half of them), so a PI in an overlap cluster keeps its score.
+    """
+    r = 0.5 * box.d_px
+    m, n = img.shape
+    r0, r1 = max(int(box.y_px - 1.4 * r) - 1, 0), min(int(box.y_px + 1.4 * r) + 2, m)
+    c0, c1 = max(int(box.x_px - 1.4 * r) - 1, 0), min(int(box.x_px + 1.4 * r) + 2, n)
+    yy, xx = np.ogrid[r0:r1, c0:c1]
+    dy, dx = yy - box.y_px, xx - box.x_px
+    rad = np.hypot(dy, dx) / r
+    sector = (np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * sectors).astype(int)
+              % sectors)
+    sub = img[r0:r1, c0:c1]
+    a, o = (rad >= 0.6) & (rad <= 0.9), (rad >= 1.1) & (rad <= 1.4)
+    na = np.bincount(sector[a], minlength=sectors)
+    no = np.bincount(sector[o], minlength=sectors)
+    ok = (na > 0) & (no > 0)
+    if ok.sum() < sectors // 2:
+        return np.inf  # mostly outside the frame: no judgement
+    diff = (np.bincount(sector[a], sub[a], sectors)[ok] / na[ok]
+            - np.bincount(sector[o], sub[o], sectors)[ok] / no[ok])
+    # The median of K sector means has about pi/2 times the variance of their mean.
+    se = max(noise, 1e-12) * math.sqrt(0.5 * math.pi * (1.0 / na[ok].sum() + 1.0 / no[ok].sum()))
+    return float(np.median(diff) / se)
+
+
+def _rim_radius(img, box):
+    """``box`` with its diameter moved to the PI's geometric rim, a quarter of the way up.
+
+    The edge field finds the steepest intensity drop. A PI is a coherent image of the
+    aperture: at the geometric rim the field has fallen to half its value inside, so the
+    intensity to a quarter (Fresnel's knife edge), and the blurred rim's steepest drop lies
+    inside it. The rim is taken where the median over directions of the intensity profile
+    first falls below outside + 0.25 (inside - outside), inside the median over 0.55-0.85
+    radii and outside the median over 1.2-1.5 radii; the median over directions ignores
+    neighbours covering less than half the rim. The box is returned unchanged where that step
+    is not clear of the profile's noise or the crossing is not within 0.85-1.25 radii.
+    """
+    r = 0.5 * box.d_px
+    n_theta = int(np.clip(round(2.0 * np.pi * r / 2.0), 32, 256))
+    theta = np.linspace(0.0, 2.0 * np.pi, n_theta, endpoint=False)
+    rho = np.arange(0.5 * r, 1.5 * r + 0.25, 0.25)
+    yy = box.y_px + rho[:, None] * np.sin(theta)[None, :]
+    xx = box.x_px + rho[:, None] * np.cos(theta)[None, :]
+    prof = np.median(ndi.map_coordinates(img, [yy, xx], order=1, mode="nearest"), axis=1)
+    inside = np.median(prof[(rho >= 0.55 * r) & (rho <= 0.85 * r)])
+    out_band = prof[(rho >= 1.2 * r) & (rho <= 1.5 * r)]
+    outside = np.median(out_band)
+    noise = 1.4826 * np.median(np.abs(out_band - outside))
+    if not inside - outside > _RIM_CONTRAST * max(noise, 1e-12):
+        return box
+    level = outside + _RIM_LEVEL * (inside - outside)
+    start = int(np.searchsorted(rho, 0.85 * r))
+    below = np.nonzero(prof[start:] < level)[0]
+    if below.size == 0:
+        return box
+    k = start + int(below[0])
+    if k == 0:
+        return box
+    frac = (prof[k - 1] - level) / max(prof[k - 1] - prof[k], 1e-12)
+    rim = rho[k - 1] + frac * (rho[k] - rho[k - 1])
+    if not 0.85 * r <= rim <= 1.25 * r:
+        return box
+    return Box(box.x_px, box.y_px, 2.0 * rim, score=box.score)
 
 
 def _explain(vx, vy, boxes, pad, half_width):

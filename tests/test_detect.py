@@ -90,7 +90,8 @@ def test_fringes_do_not_split_a_large_bright_pi():
 
 def test_second_pass_finds_dim_pi_under_bright_one():
     # A PI of mean level 2 over noise sigma 3, its disc half covered by a PI 37 times brighter:
-    # the first pass alone misses it; with that PI's rim removed, the second pass finds it.
+    # the first pass alone mostly misses it (2 of 5 draws since the frame is smoothed before
+    # the closing, 0 before); with that PI's rim removed, the second pass finds it.
     dim = (280.0, 215.0, 27.0, 4, 7.5, 0.25)
     pis = PIS + [(250.0, 200.0, 27.5, 150, 6.5, 0.1), dim]
     with_pass = without_pass = 0
@@ -100,7 +101,7 @@ def test_second_pass_finds_dim_pi_under_bright_one():
         with_pass += len(match_circles(as_array(boxes), gt[-1:], 5.0))
         without_pass += len(match_circles(as_array(detect(img, research=None)), gt[-1:], 5.0))
         assert len(match_circles(as_array(boxes), gt, 10.0)) >= len(gt) - 1
-    assert with_pass >= 3 and without_pass <= 1, (with_pass, without_pass)
+    assert with_pass >= 4 and with_pass >= without_pass + 2, (with_pass, without_pass)
 
 
 def test_uint8_and_float_give_same_boxes():
