@@ -64,7 +64,8 @@ _RIM_LEVEL = 0.25
 # moved to that level.
 _RIM_CONTRAST = 4.0
 # Significance (in standard errors from the pixel noise) of the step across the rim that a
-# circle needs: in the second pass always, in the first where it fails the sector test.
+# circle needs: in the second pass always, in the first (noisy frames only) where it fails
+# the sector test.
 _Z_MIN = 5.0
 # Pixel noise, in units of the quantisation noise, above which the frame is smoothed at the
 # edge scale before the closing.
@@ -489,12 +490,14 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     min_dist = max(1, int(round(min_separation * r_ref)))
     boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, threshold), min_dist,
                     threshold, false_rate, edge_tolerance, [])
-    # Intensity check of the first pass: a PI is brighter just inside its rim than just
-    # outside in most directions (sector test), or its step across the rim stands out of the
-    # pixel noise. A circle that does neither is made of noise or of other PIs' edges.
+    # Intensity check of the first pass in a noisy frame, where noise and the noisy arcs of
+    # neighbours make circles that the mirror test lets through: a PI is brighter just inside
+    # its rim than just outside in most directions (sector test), or its step across the rim
+    # stands out of the pixel noise. Where the pixel noise is negligible the check is skipped.
     smooth = ndi.gaussian_filter(img, 1.0)
-    boxes = [b for b in boxes if _step_fraction(smooth, b) >= _STEP_FRACTION
-             or _step_z(img, b, noise) >= _Z_MIN]
+    if noisy:
+        boxes = [b for b in boxes if _step_fraction(smooth, b) >= _STEP_FRACTION
+                 or _step_z(img, b, noise) >= _Z_MIN]
     if research is not None and boxes:
         # Explain and re-search: the rims of the PIs found so far account for the strongest
         # edges; without them, circles made of their arcs vanish, and a dim PI beside or under

@@ -140,6 +140,97 @@ def test_radius_range_from_system():
         detect(img, object(), z_range_m=(1e-3, 2e-3))
 
 
+def test_wide_system_range_keeps_small_and_large_pis():
+    # A system whose depth range spans radii 13-40 px: the range is not narrowed to one size,
+    # and each size is scored with its own filling and smoothing.
+    class System:
+        pixel_pitch = 6.45e-6
+
+        def d_pi(self, z):
+            return 2 * 40.0 * self.pixel_pitch * z / 6e-3   # 13.3 px at 2 mm, 40 px at 6 mm
+
+    pis = [(100.0, 100.0, 15.0, 100, 4.0, 0.1), (260.0, 120.0, 38.0, 80, 7.0, -0.2),
+           (420.0, 110.0, 24.0, 60, 5.5, 0.2)]
+    img, gt = synthetic_frame(5, pis=pis, shape=(240, 520))
+    det = as_array(detect(img, System(), z_range_m=(2e-3, 6e-3)))
+    pairs = match_circles(det, gt, 5.0)
+    assert sorted(pairs[:, 1]) == [0, 1, 2]
+    d_err = np.abs(det[pairs[:, 0], 2] - gt[pairs[:, 1], 2]) / gt[pairs[:, 1], 2]
+    assert d_err.max() < 0.05
+    assert len(det) == 3
+
+
+def _bubble_frame(seed, noise_var):
+    """The frame of `ipicl demo` (6 bubbles, 2-5 mm) and each bubble's brightest glare disc."""
+    from ipicl import presets, synth
+    from ipicl.plots import pi_circles
+
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=6, shape=(256, 320), seed=seed, z_range=(2e-3, 5e-3),
+                                   noise_var=noise_var, noise_mean=0.05)
+    seen = pi_circles(system, truth, img.shape)
+    em = truth.emitters(system)
+    power = np.abs(em.amplitude) ** 2
+    bright = np.array([power[em.group == i].max() for i in range(len(truth))])
+    return system, img, seen, bright / bright.max()
+
+
+def test_demo_bubbles_found_at_their_brightest_glare_disc():
+    # Every bubble of the demo frame whose disc lies in the frame and is at least a quarter as
+    # bright as the brightest is found within 2 px in centre and diameter (before: diameters
+    # 5-20 px small, two bubbles missed); no box is far from every bubble.
+    system, img, seen, rel = _bubble_frame(7, 0.01)
+    m, n = img.shape
+    r = seen[:, 2] / 2
+    inside = ((seen[:, 0] >= r) & (seen[:, 1] >= r) & (seen[:, 0] + r <= n - 1)
+              & (seen[:, 1] + r <= m - 1))
+    want = seen[inside & (rel >= 0.25)]
+    assert len(want) == 4
+    boxes = detect(img, system, z_range_m=(2e-3, 5e-3))
+    det = np.array([[b.x_px, b.y_px, b.d_px] for b in boxes])
+    for x, y, d in want:
+        err = np.hypot(det[:, 0] - x, det[:, 1] - y)
+        k = int(np.argmin(err))
+        assert err[k] <= 2.0 and abs(det[k, 2] - d) <= 2.0, (x, y, d, det[k])
+    far = np.hypot(det[:, None, 0] - seen[None, :, 0], det[:, None, 1] - seen[None, :, 1]).min(1)
+    assert far.max() < 15.0
+
+
+def test_isolated_bubble_diameter_unbiased():
+    # The rim is placed where the intensity is a quarter of the way up the step (the field at
+    # half): the diameter matches d_PI to 1.5 px from 30 to 88 px (the steepest drop alone
+    # gave 4-7 px small).
+    import ipicl
+    from ipicl import presets
+    from ipicl.plots import pi_circles
+    from ipicl.render import render
+
+    system = presets.bubble_tank()
+    shape = (224, 224)
+    for z in (2e-3, 4e-3, 6e-3):
+        x, y = system.from_pixels(112.0, 112.0, z, shape)
+        p = ipicl.Particles(np.array([x]), np.array([y]), np.array([z]), np.array([50e-6]))
+        img = render(system, p, shape, backend="numpy")
+        col, row, d = pi_circles(system, p, shape)[0]
+        (box,) = detect(img / img.max(), min_radius_px=0.35 * d, max_radius_px=0.65 * d)
+        assert abs(box.d_px - d) < 1.5 and np.hypot(box.x_px - col, box.y_px - row) < 1.0, (z, box)
+
+
+def test_noisy_bubble_frame_precision_and_recall():
+    # At the paper's noise level (variance 0.1 of the frame maximum, clipped) on the demo
+    # frames of seeds 9 and 10: at least 8 of the 12 bubbles found, at most 2 false boxes
+    # (before: 6 found, 6 false).
+    found = n_det = 0
+    for seed in (9, 10):
+        system, img, seen, rel = _bubble_frame(seed, 0.1)
+        boxes = detect(img, system, z_range_m=(2e-3, 5e-3))
+        det = as_array(boxes)
+        gt = np.c_[seen[:, :2], seen[:, 2] / 2]
+        found += len(match_circles(det, gt, 5.0))
+        n_det += len(det)
+    assert found >= 8 and n_det - found <= 2, (found, n_det)
+
+
 @pytest.mark.parametrize("bad, kwargs, name", [
     (np.zeros((10, 10, 3)), {}, "2-D"),
     (np.zeros(100), {}, "2-D"),
