@@ -70,6 +70,9 @@ _Z_MIN = 5.0
 # Pixel noise, in units of the quantisation noise, above which the frame is smoothed at the
 # edge scale before the closing.
 _NOISY = 2.0
+# Second pass in a frame without significant pixel noise: a circle of which at least this
+# share lies outside the rims cut out is scored over that share only.
+_MIN_VISIBLE = 0.6
 # Relative step between tried radii in the first (size-finding) pass.
 _COARSE_STEP = 0.06
 # Widest ratio of radii scored with one fringe filling and smoothing scale.
@@ -294,8 +297,44 @@ class _Bands:
 
     def explain(self, boxes):
         """Cut the rims of ``boxes`` out of every band's edge field."""
+        self.masks = []
         for vx, vy, sigma, _ in self.fields:
-            _explain(vx, vy, boxes, self.pad, _RIM_HALF_WIDTH_PX + sigma)
+            mask = np.zeros(vx.shape, np.float32)
+            _explain(vx, vy, boxes, self.pad, _RIM_HALF_WIDTH_PX + sigma, mask)
+            self.masks.append(mask)
+
+    def visible(self):
+        """Share of each circle (len(radii), M, N) outside the rims cut out by ``explain``.
+
+        One FFT correlation of the cut-out mask with the unit-mean ring (Fourier transform
+        ``J0(2 pi r k)``), spread by the same Gaussian as the scoring ring, at every third
+        radius and at the last of each band, linearly interpolated between (the cut-out
+        bands are several pixels wide, so the share changes slowly with the radius).
+        """
+        out = []
+        for g, mask in zip(self.groups, self.masks):
+            m, n = mask.shape
+            ky = sp_fft.fftfreq(m).astype(np.float32)[:, None]
+            kx = sp_fft.rfftfreq(n).astype(np.float32)[None, :]
+            k = np.hypot(kx, ky)
+            fm = sp_fft.rfft2(mask, workers=-1)
+            blur = np.exp(-2.0 * np.pi ** 2 * _RING_WIDTH_PX ** 2 * k ** 2)
+            p, (mm, nn) = self.pad, self.shape
+            radii = self.radii[g]
+            at = sorted(set(range(0, radii.size, 3)) | {radii.size - 1})
+            vis = []
+            for i in at:
+                filt = (special.j0(2.0 * np.pi * radii[i] * k) * blur).astype(np.float32)
+                cov = sp_fft.irfft2(filt * fm, s=(m, n), workers=-1)[p:p + mm, p:p + nn]
+                vis.append(1.0 - np.clip(cov, 0.0, 1.0))
+            for i in range(radii.size):
+                j = min(int(np.searchsorted(at, i, side="right")) - 1, len(at) - 2)
+                if j < 0:
+                    out.append(vis[0])
+                    continue
+                w = (radii[i] - radii[at[j]]) / (radii[at[j + 1]] - radii[at[j]])
+                out.append((1.0 - w) * vis[j] + w * vis[j + 1])
+        return np.stack(out).astype(np.float32)
 
 
 def _dominant_radius(img, lo, hi, threshold, floor, presmooth):
@@ -506,6 +545,13 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         # ridge) sorts out, in place of the mirror test, which is pessimistic at that level.
         bands.explain(boxes)
         vol = bands.volume()
+        if not noisy:
+            # A dim PI in a cluster crosses the rims of brighter neighbours, whose edges are
+            # now cut out: score it over the rest of its circle, where at least _MIN_VISIBLE
+            # of it is left. In a noisy frame the noise of a partial mean grows as the part
+            # shrinks, and the rescaling lets noise circles in (measured on synthetic frames).
+            vis = bands.visible()
+            vol = np.where(vis >= _MIN_VISIBLE, vol / np.maximum(vis, 1e-6), vol)
         low = research * threshold
         n_first = len(boxes)
         boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, low), min_dist, low,
@@ -513,8 +559,44 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         boxes = boxes[:n_first] + [b for b in boxes[n_first:]
                                    if _step_fraction(smooth, b) >= _STEP_FRACTION
                                    and _step_z(img, b, noise) >= _Z_MIN]
+    if system is not None:
+        boxes = _drop_glare_partners(smooth, boxes)
     boxes = [_rim_radius(smooth, b) for b in boxes]
     return boxes
+
+
+def _drop_glare_partners(img, boxes):
+    """``boxes`` without the dimmer disc of each pair that one particle's glare points make.
+
+    A particle's PI is the union of one defocused disc per glare point: discs of the same
+    diameter (same depth), offset along the scattering plane (the sensor's x axis) by a
+    fraction of the particle's image. Of two boxes on the same row (within 2 px or 5 % of the
+    radius), of the same diameter (within 2 px or 5 %) and less than 1.5 radii apart, the one
+    whose disc is dimmer (mean of the frame over 0.8 radii) is that particle's weaker glare
+    point, not a particle of its own.
+    """
+    if len(boxes) < 2:
+        return boxes
+    level = []
+    for b in boxes:
+        r = 0.4 * b.d_px
+        m, n = img.shape
+        r0, r1 = max(int(b.y_px - r), 0), min(int(b.y_px + r) + 2, m)
+        c0, c1 = max(int(b.x_px - r), 0), min(int(b.x_px + r) + 2, n)
+        yy, xx = np.ogrid[r0:r1, c0:c1]
+        disc = np.hypot(yy - b.y_px, xx - b.x_px) <= r
+        level.append(float(img[r0:r1, c0:c1][disc].mean()) if disc.any() else -np.inf)
+    order = np.argsort(-np.array(level), kind="stable")
+    kept = []
+    for i in order:
+        b = boxes[i]
+        tol = max(2.0, 0.05 * b.d_px)
+        if any(abs(b.y_px - k.y_px) <= tol and abs(b.d_px - k.d_px) <= tol
+               and abs(b.x_px - k.x_px) < 0.75 * (b.d_px + k.d_px) / 2 for k in kept):
+            continue
+        kept.append(b)
+    keep = {id(b) for b in kept}
+    return [b for b in boxes if id(b) in keep]
 
 
 def _step_fraction(img, box, sectors=32):
@@ -612,8 +694,9 @@ def _rim_radius(img, box):
     return Box(box.x_px, box.y_px, 2.0 * rim, score=box.score)
 
 
-def _explain(vx, vy, boxes, pad, half_width):
-    """Zero the edge field (in place) within ``half_width`` pixels of each box's rim."""
+def _explain(vx, vy, boxes, pad, half_width, mask=None):
+    """Zero the edge field (in place) within ``half_width`` pixels of each box's rim; mark
+    those pixels 1 in ``mask`` if given."""
     m, n = vx.shape
     for b in boxes:
         cx, cy, r = b.x_px + pad, b.y_px + pad, 0.5 * b.d_px
@@ -623,6 +706,8 @@ def _explain(vx, vy, boxes, pad, half_width):
         ring = np.abs(np.hypot(yy - cy, xx - cx) - r) <= half_width
         vx[r0:r1, c0:c1][ring] = 0.0
         vy[r0:r1, c0:c1][ring] = 0.0
+        if mask is not None:
+            mask[r0:r1, c0:c1][ring] = 1.0
 
 
 def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, boxes):

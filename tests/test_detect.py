@@ -160,6 +160,25 @@ def test_wide_system_range_keeps_small_and_large_pis():
     assert len(det) == 3
 
 
+def test_glare_partner_dropped_with_a_system():
+    # One particle's two glare-point discs: same diameter, same row, 0.8 radii apart, the
+    # second 6 times dimmer. With a system the detector reports the brighter disc only;
+    # without one, both (they could be two particles).
+    class System:
+        pixel_pitch = 6.45e-6
+        z_range = (3.0e-3, 4.0e-3)
+
+        def d_pi(self, z):
+            return 2 * 27.0 * self.pixel_pitch * z / 3.5e-3
+
+    pis = [(150.0, 120.0, 27.0, 120, 7.0, 0.0), (171.6, 120.0, 27.0, 20, 7.0, 0.0)]
+    img, gt = synthetic_frame(6, noise=1.0, pis=pis, shape=(240, 320))
+    alone = as_array(detect(img))
+    assert len(match_circles(alone, gt, 4.0)) == 2
+    with_system = as_array(detect(img, System()))
+    assert len(with_system) == 1 and len(match_circles(with_system, gt[:1], 2.0)) == 1
+
+
 def _bubble_frame(seed, noise_var):
     """The frame of `ipicl demo` (6 bubbles, 2-5 mm) and each bubble's brightest glare disc."""
     from ipicl import presets, synth
