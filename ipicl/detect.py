@@ -19,13 +19,22 @@ boundary across which the intensity drops from inside to outside.
    two overlapping discs each keep the arcs of their boundary that the other does not hide.
 4. *Size prior*: PIs in one frame have similar diameters (similar defocus); a first pass over
    the whole radius range finds the dominant radius, and the second pass searches around it with
-   the filling and smoothing scaled to it.
+   the filling and smoothing scaled to it. A radius range derived from a system's depth range
+   is used whole (a thick volume holds PIs of very different size), in bands of radii.
 5. Local maxima over centre (with a minimum separation) and radius, sub-pixel refinement by
-   quadratic interpolation, and removal of PIs cut by the frame edge.
+   quadratic interpolation, and removal of PIs cut by the frame edge. In a frame with
+   significant pixel noise, the frame is smoothed at the edge scale before the closing, and
+   each circle must be brighter inside than outside in most directions or by a significant
+   step.
 6. *Explain and re-search*: the rims of the PIs found are cut out of the edge field and the
    frame is scored again with a lower threshold; a new circle must also be brighter just
    inside its rim than just outside in most directions (intensities of overlapping PIs add, so
-   this holds under a neighbour too, while noise makes it hold in half of them).
+   this holds under a neighbour too, while noise makes it hold in half of them), by a step
+   that stands out of the pixel noise.
+7. *Glare points* (with a system): the dimmer of two same-size discs on one row, less than
+   1.5 radii apart, is the other glare point of the same particle.
+8. *Rim*: the radius is moved from the steepest drop to where the intensity is a quarter of
+   the way up the step (coherent edge: the field is at half there).
 """
 
 import csv
@@ -421,8 +430,12 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     system : object, optional
         Optical system giving the expected PI size: ``system.d_pi(z)`` (PI diameter on the
         sensor in metres at depth ``z`` in metres) and ``system.pixel_pitch`` (metres). Used
-        only for the radius bounds not given explicitly, over ``z_range_m`` (or
-        ``system.z_range``), with a 10 % margin.
+        for the radius bounds not given explicitly, over ``z_range_m`` (or
+        ``system.z_range``), with a 10 % margin; a range so derived is searched whole (it is
+        the size prior: ``size_spread`` does not narrow it), in bands of radii with their
+        own fringe filling and smoothing. With a system, of two boxes on one row, of one
+        diameter and less than 1.5 radii apart (one particle's two glare-point discs, offset
+        along the scattering plane x), the dimmer is dropped.
     min_radius_px, max_radius_px : float, optional
         Range of PI radii to search (pixels). Default 8 and 64 pixels (PI diameters 16 to 128
         pixels). ``min_radius_px >= 3``, ``max_radius_px >= min_radius_px``.
@@ -434,7 +447,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     size_spread : float or None, optional
         PIs within a frame are assumed to have radii within a factor ``1 + size_spread`` of
         the frame's dominant radius (found in a first pass). Default 0.25; ``None`` searches
-        the whole radius range with no size prior. In [0.05, 10].
+        the whole radius range with no size prior. In [0.05, 10]. Not used when the radius
+        range comes from ``system``.
     min_separation : float, optional
         Smallest centre distance between two PIs, as a fraction of the dominant radius.
         Default 0.25 (two PIs may overlap by most of their area). In [0.05, 2].
@@ -450,17 +464,21 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         ``threshold`` alone.
     research : float or None, optional
         Second pass: the rims of the PIs found are removed from the edge field and the frame
-        is searched again down to a score of ``research * threshold``; a circle found then is
-        kept only if, in at least 80 % of the angular sectors around it, the frame is brighter
-        just inside its rim than just outside. Default 0.8; ``None`` skips the second pass.
-        In [0.1, 1].
+        is searched again down to a score of ``research * threshold`` (in a frame without
+        significant pixel noise, a circle at least 60 % outside the removed rims is scored
+        over that part); a circle found then is kept only if, in at least 80 % of the angular
+        sectors around it, the frame is brighter just inside its rim than just outside, and
+        that step stands 5 standard errors above the pixel noise. Default 0.8; ``None`` skips
+        the second pass. In [0.1, 1].
 
     Returns
     -------
     list of Box
         One box per PI: those of the first pass, strongest first, then those of the second;
         ``score`` is the circle score clipped to [0, 1] (in the second pass, of the field
-        without the first-pass rims).
+        without the first-pass rims). ``d_px`` is the diameter of the geometric rim, where
+        the intensity is a quarter of the way up from outside to inside (the field at half):
+        for a coherent PI 2-6 px more than the steepest drop.
 
     Raises
     ------
