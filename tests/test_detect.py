@@ -318,10 +318,10 @@ def test_labelme_malformed(tmp_path, doc, message):
         boxes_from_labelme(p)
 
 
-# Overall F1 measured on the six fj_ipi frames with the default settings is 0.839
-# (bench/results/detection.md; 0.831 without the second pass); the test allows a small margin
-# below it.
-REAL_F1_MIN = 0.825
+# Overall F1 measured on the six fj_ipi frames with the default settings is 0.848
+# (bench/results/detection.md; 0.828 without the second pass, 0.839 before the changes of
+# December 2026); the test allows a small margin below it.
+REAL_F1_MIN = 0.835
 
 
 def test_real_frames_f1():
