@@ -3,19 +3,25 @@
 Precision, recall and F1 at a centre tolerance of 15 pixels (one-to-one Hungarian matching),
 centre and radius errors of the matched PIs, per frame and overall, and run time per frame.
 The defaults were chosen on frames 000000-000002 (the tuning split); frames 000003-000005 are
-held out and reported apart. A second table scores the same detector on synthetic dense frames
-(``ipicl.synth.dense_frame``) with known PI positions, and both tables also show the detector
-without its second (re-search) pass. Writes bench/results/detection.md and overlay pictures
+held out and reported apart. A second table scores the same detector on synthetic bubble
+frames (``ipicl.synth.dense_frame``): dense 512 x 512 frames over a 1 mm deep sheet, and the
+frames of ``ipicl demo`` (6 bubbles, 320 x 256, 2-5 mm, system given), against the disc of
+each bubble's brightest glare point (``ipicl.plots.pi_circles``), with the diameter error of
+the matched PIs and the share found within the demo's 2 px (centre and diameter). Both tables
+also show the detector without its second (re-search) pass, and, with ``--compare REV``, the
+detector of git revision REV. Writes bench/results/detection.md and overlay pictures
 docs/img/detection_*.png.
 
 Run from the repository root::
 
-    PYTHONPATH=. python bench/detection.py
+    PYTHONPATH=. python bench/detection.py [--compare REV]
 """
 
 import argparse
 import datetime
+import importlib.util
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,6 +30,7 @@ import numpy as np
 
 from ipicl import presets, synth
 from ipicl.detect import boxes_from_csv, detect, match_circles
+from ipicl.plots import pi_circles
 from _host import cpu_name as _cpu_name
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,6 +48,14 @@ SYNTH_Z_M = (4.0e-3, 5.0e-3)
 SYNTH_DENSITY = 0.3
 SYNTH_NOISE_VAR = (0.01, 0.1)
 SYNTH_SEEDS = (0, 1, 2)
+# The frames of `ipicl demo` (ipicl/cli.py, _demo_fit): 6 bubbles over 2-5 mm on 320 x 256 px,
+# noise mean 0.05, the system and depth range passed to the detector; seed 7 is the demo's.
+DEMO_SHAPE = (256, 320)
+DEMO_Z_M = (2.0e-3, 5.0e-3)
+DEMO_N = 6
+DEMO_SEEDS = (7, 8, 9, 10, 11, 12)
+# The demo uses detected boxes only if every one is within this distance (centre and diameter).
+DEMO_TOL_PX = 2.0
 
 
 def as_array(boxes):
@@ -65,25 +80,57 @@ def prf(tp, n_det, n_gt):
     return p, r, (2 * p * r / (p + r) if p + r else 0.0)
 
 
-def synthetic_rows():
-    """Precision, recall and F1 of each variant on the synthetic frames, per noise level."""
+def load_revision(rev):
+    """``detect`` of ``ipicl/detect.py`` at git revision ``rev`` (other modules as they are)."""
+    src = subprocess.check_output(["git", "-C", str(ROOT), "show", f"{rev}:ipicl/detect.py"])
+    path = Path("/tmp") / f"ipicl_detect_{rev.replace('/', '_')}.py"
+    path.write_bytes(src)
+    spec = importlib.util.spec_from_file_location(f"ipicl._detect_{abs(hash(rev))}", path)
+    module = importlib.util.module_from_spec(spec)
+    module.__package__ = "ipicl"
+    spec.loader.exec_module(module)
+    return module.detect
+
+
+def synthetic_frames():
+    """(set name, noise variance, image, truth (K, 3) col/row/radius, detector keywords)."""
     system = presets.bubble_tank()
-    rows = []
+    out = []
     for var in SYNTH_NOISE_VAR:
-        counts = {name: [0, 0, 0] for name, _ in VARIANTS}
         for seed in SYNTH_SEEDS:
             image, truth = synth.dense_frame(system, density=SYNTH_DENSITY, shape=SYNTH_SHAPE,
                                              seed=seed, z_range=SYNTH_Z_M, noise_var=var)
-            col, row = system.to_pixels(truth.x, truth.y, truth.z, image.shape)
-            r = 0.5 * np.atleast_1d(system.d_pi(truth.z)) / system.pixel_pitch
-            gt = np.stack([col, row, r], axis=1)
-            for name, kw in VARIANTS:
-                det = as_array(detect(image, **kw))
-                c = counts[name]
-                c[0] += len(match_circles(det, gt, TOLERANCE_PX))
-                c[1] += len(det)
-                c[2] += len(gt)
-        rows += [(var, name, *counts[name]) for name, _ in VARIANTS]
+            out.append(("dense", var, image, pi_circles(system, truth, image.shape), {}))
+        for seed in DEMO_SEEDS:
+            image, truth = synth.dense_frame(system, n=DEMO_N, shape=DEMO_SHAPE, seed=seed,
+                                             z_range=DEMO_Z_M, noise_var=var, noise_mean=0.05)
+            out.append(("demo", var, image, pi_circles(system, truth, image.shape),
+                        {"system": system, "z_range_m": DEMO_Z_M}))
+    for frame in out:
+        frame[3][:, 2] *= 0.5  # diameter -> radius
+    return out
+
+
+def synthetic_rows(variants):
+    """Counts and diameter errors of each variant on the synthetic frames, per set and noise."""
+    frames = synthetic_frames()
+    rows = []
+    for name in ("dense", "demo"):
+        for var in SYNTH_NOISE_VAR:
+            for vname, fn, kw in variants:
+                tp = nd = ng = strict = 0
+                dd = []
+                for fname, fvar, image, gt, extra in frames:
+                    if fname != name or fvar != var:
+                        continue
+                    det = as_array(fn(image, **extra, **kw))
+                    pairs = match_circles(det, gt, TOLERANCE_PX)
+                    d_err = 2.0 * (det[pairs[:, 0], 2] - gt[pairs[:, 1], 2])
+                    c_err = np.hypot(*(det[pairs[:, 0], :2] - gt[pairs[:, 1], :2]).T)
+                    tp, nd, ng = tp + len(pairs), nd + len(det), ng + len(gt)
+                    strict += int(np.sum((c_err <= DEMO_TOL_PX) & (np.abs(d_err) <= DEMO_TOL_PX)))
+                    dd.extend(d_err)
+                rows.append((name, var, vname, tp, nd, ng, np.array(dd), strict))
     return rows
 
 
@@ -125,8 +172,13 @@ def main(argv=None):
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "detection.md")
     ap.add_argument("--overlays", default="0,3", help="frame indices to draw, comma separated")
+    ap.add_argument("--compare", metavar="REV", default=None,
+                    help="also score ipicl/detect.py of this git revision (e.g. a commit)")
     args = ap.parse_args(argv)
 
+    variants = [(name, detect, kw) for name, kw in VARIANTS]
+    if args.compare:
+        variants.append((f"revision `{args.compare}` (defaults)", load_revision(args.compare), {}))
     frames = sorted(args.data.glob("*.png"))
     if not frames:
         sys.exit(f"no frames under {args.data}")
@@ -142,8 +194,14 @@ def main(argv=None):
         dt = time.perf_counter() - t0
         det = as_array(boxes)
         s = frame_stats(det, gt)
-        variants = [s] + [frame_stats(as_array(detect(image, **kw)), gt) for _, kw in VARIANTS[1:]]
-        rows.append((png.stem, s, dt, variants))
+        s["time"] = dt
+        variants_stats = [s]
+        for _, fn, kw in variants[1:]:
+            fn(image[:64, :64], **kw)
+            t0 = time.perf_counter()
+            det_v = as_array(fn(image, **kw))
+            variants_stats.append(dict(frame_stats(det_v, gt), time=time.perf_counter() - t0))
+        rows.append((png.stem, s, dt, variants_stats))
         all_c.append(s["centre"])
         all_r.append(s["radius"])
         for k in ("n_gt", "n_det", "tp"):
@@ -168,7 +226,9 @@ def main(argv=None):
         f"- Date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"- CPU: {platform.processor() or platform.machine()}, "
         f"{_cpu_name()}; Python {platform.python_version()}, numpy {np.__version__}",
-        f"- Command: `PYTHONPATH=. {Path(sys.executable).name} bench/detection.py`"
+        f"- Host: {platform.node()}",
+        f"- Command: `PYTHONPATH=. {Path(sys.executable).name} bench/detection.py"
+        f"{''.join(' ' + a for a in (sys.argv[1:] if argv is None else argv))}`"
         " (from the repository root)",
         "- Detector: `ipicl.detect.detect(image)` with default settings (no system, no tuning "
         "per frame).",
@@ -189,26 +249,41 @@ def main(argv=None):
                  f"{totals['time'] / len(rows):.2f} (mean) |")
     lines += ["", "## Tuning and held-out frames", "",
               f"Defaults chosen on frames {', '.join(TUNING)} (tuning); the others are held out.",
-              "", "| detector | frames | labelled | detected | matched | precision | recall | F1 |",
-              "|---|---|---|---|---|---|---|---|"]
-    for v, (vname, _) in enumerate(VARIANTS):
+              "Time: mean seconds per frame, each variant timed in the same run.",
+              "", "| detector | frames | labelled | detected | matched | precision | recall | F1 "
+              "| time (s) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for v, (vname, _, _) in enumerate(variants):
         for split, keep in (("tuning", lambda n: n in TUNING),
                             ("held out", lambda n: n not in TUNING), ("all", lambda n: True)):
             sel = [x[3][v] for x in rows if keep(x[0])]
             tp, nd, ng = (sum(x[k] for x in sel) for k in ("tp", "n_det", "n_gt"))
             p, r, f = prf(tp, nd, ng)
+            t = np.mean([x["time"] for x in sel])
             lines.append(f"| {vname} | {split} | {ng} | {nd} | {tp} | {p:.3f} | {r:.3f} | "
-                         f"{f:.3f} |")
-    lines += ["", "## Synthetic dense frames", "",
-              f"`ipicl.synth.dense_frame(presets.bubble_tank(), density={SYNTH_DENSITY:g}, "
+                         f"{f:.3f} | {t:.2f} |")
+    lines += ["", "## Synthetic bubble frames", "",
+              "Truth: the disc of each bubble's brightest glare point, "
+              "`ipicl.plots.pi_circles(system, truth, shape)` (what `ipicl demo` judges "
+              "detections against); same matching. d error: detected minus true diameter of "
+              f"the matched PIs. Within {DEMO_TOL_PX:g} px: share of the true PIs found with "
+              f"centre and diameter both within {DEMO_TOL_PX:g} px (what `ipicl demo` needs to "
+              "use the detected boxes).", "",
+              f"- dense: `synth.dense_frame(presets.bubble_tank(), density={SYNTH_DENSITY:g}, "
               f"shape={SYNTH_SHAPE}, z_range={SYNTH_Z_M}, noise_var=...)`, seeds "
-              f"{', '.join(map(str, SYNTH_SEEDS))}; truth centres from `system.to_pixels`, radii "
-              "from `system.d_pi(z)`; same matching.",
-              "", "| noise variance | detector | true PIs | detected | matched | precision | recall "
-              "| F1 |", "|---|---|---|---|---|---|---|---|"]
-    for var, vname, tp, nd, ng in synthetic_rows():
+              f"{', '.join(map(str, SYNTH_SEEDS))}; `detect(image)`.",
+              f"- demo: `synth.dense_frame(presets.bubble_tank(), n={DEMO_N}, shape={DEMO_SHAPE}, "
+              f"z_range={DEMO_Z_M}, noise_var=..., noise_mean=0.05)`, seeds "
+              f"{', '.join(map(str, DEMO_SEEDS))}; `detect(image, system, z_range_m={DEMO_Z_M})`.",
+              "", "| frames | noise variance | detector | true PIs | detected | matched | precision "
+              "| recall | F1 | d error median (px) | abs d error median (px) "
+              f"| within {DEMO_TOL_PX:g} px |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, var, vname, tp, nd, ng, dd, strict in synthetic_rows(variants):
         p, r, f = prf(tp, nd, ng)
-        lines.append(f"| {var:g} | {vname} | {ng} | {nd} | {tp} | {p:.3f} | {r:.3f} | {f:.3f} |")
+        derr = (f"{np.median(dd):+.1f} | {np.median(np.abs(dd)):.1f}" if dd.size else "- | -")
+        lines.append(f"| {name} | {var:g} | {vname} | {ng} | {nd} | {tp} | {p:.3f} | {r:.3f} | "
+                     f"{f:.3f} | {derr} | {strict / max(ng, 1):.2f} |")
     lines.append("")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
