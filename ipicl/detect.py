@@ -19,13 +19,22 @@ boundary across which the intensity drops from inside to outside.
    two overlapping discs each keep the arcs of their boundary that the other does not hide.
 4. *Size prior*: PIs in one frame have similar diameters (similar defocus); a first pass over
    the whole radius range finds the dominant radius, and the second pass searches around it with
-   the filling and smoothing scaled to it.
+   the filling and smoothing scaled to it. A radius range derived from a system's depth range
+   is used whole (a thick volume holds PIs of very different size), in bands of radii.
 5. Local maxima over centre (with a minimum separation) and radius, sub-pixel refinement by
-   quadratic interpolation, and removal of PIs cut by the frame edge.
+   quadratic interpolation, and removal of PIs cut by the frame edge. In a frame with
+   significant pixel noise, the frame is smoothed at the edge scale before the closing, and
+   each circle must be brighter inside than outside in most directions or by a significant
+   step.
 6. *Explain and re-search*: the rims of the PIs found are cut out of the edge field and the
    frame is scored again with a lower threshold; a new circle must also be brighter just
    inside its rim than just outside in most directions (intensities of overlapping PIs add, so
-   this holds under a neighbour too, while noise makes it hold in half of them).
+   this holds under a neighbour too, while noise makes it hold in half of them), by a step
+   that stands out of the pixel noise.
+7. *Glare points* (with a system): the dimmer of two same-size discs on one row, less than
+   1.5 radii apart, is the other glare point of the same particle.
+8. *Rim*: the radius is moved from the steepest drop to where the intensity is a quarter of
+   the way up the step (coherent edge: the field is at half there).
 """
 
 import csv
@@ -57,8 +66,26 @@ _RIM_HALF_WIDTH_PX = 1.5
 # Share of angular sectors in which a second-pass circle must be brighter just inside its rim
 # than just outside (noise gives one half on average).
 _STEP_FRACTION = 0.8
+# Level (fraction of the step from outside to inside) at which the intensity crosses a PI's
+# geometric rim: the field is at half its inside value there, the intensity at a quarter.
+_RIM_LEVEL = 0.25
+# Smallest inside-outside step, in units of the outside profile's noise, for the rim to be
+# moved to that level.
+_RIM_CONTRAST = 4.0
+# Significance (in standard errors from the pixel noise) of the step across the rim that a
+# circle needs: in the second pass always, in the first (noisy frames only) where it fails
+# the sector test.
+_Z_MIN = 5.0
+# Pixel noise, in units of the quantisation noise, above which the frame is smoothed at the
+# edge scale before the closing.
+_NOISY = 2.0
+# Second pass in a frame without significant pixel noise: a circle of which at least this
+# share lies outside the rims cut out is scored over that share only.
+_MIN_VISIBLE = 0.6
 # Relative step between tried radii in the first (size-finding) pass.
 _COARSE_STEP = 0.06
+# Widest ratio of radii scored with one fringe filling and smoothing scale.
+_BAND_RATIO = 1.6
 # Number of strongest circles whose radii set the frame's dominant PI size.
 _SIZE_SAMPLE = 25
 # Gaussian sigma (pixels) over which the scoring circle is spread across its radius.
@@ -144,8 +171,15 @@ def _quantisation_step(img):
     return float(np.median(np.diff(values)[:64]))
 
 
-def _edge_field(img, fill_px, sigma, floor):
-    """Thinned, clutter-normalised, saturated gradient field (vx, vy) of shape (M, N)."""
+def _edge_field(img, fill_px, sigma, floor, presmooth=False):
+    """Thinned, clutter-normalised, saturated gradient field (vx, vy) of shape (M, N).
+
+    With ``presmooth`` the frame is first smoothed with a Gaussian of the edge scale
+    ``sigma``: the closing, a max-min filter, would otherwise turn pixel noise into bright
+    speckle and a noisy rim into fragments.
+    """
+    if presmooth:
+        img = ndi.gaussian_filter(img, sigma)
     if fill_px >= 1:
         img = ndi.grey_closing(img, footprint=_disk(fill_px))
     gy = ndi.gaussian_filter(img, sigma, order=(1, 0))
@@ -175,8 +209,9 @@ def _disk(radius):
 class _CircleScorer:
     """Mean inward component of an edge field over circles of given radii, for every centre."""
 
-    def __init__(self, vx, vy, pad, norm=1.0):
+    def __init__(self, vx, vy, pad, norm=1.0, out_shape=None):
         self.pad = pad
+        self.out_shape = out_shape or (vx.shape[0] - 2 * pad, vx.shape[1] - 2 * pad)
         self.norm = norm
         m, n = vx.shape
         self.shape = (m, n)
@@ -194,20 +229,20 @@ class _CircleScorer:
     def __call__(self, radius):
         filt = (special.j1(2.0 * np.pi * radius * self.k) * self.blur).astype(np.float32)
         out = sp_fft.irfft2(filt * self.proj, s=self.shape, workers=-1)
-        p = self.pad
-        return (out[p:self.shape[0] - p, p:self.shape[1] - p] / self.norm).astype(np.float32)
+        p, (m, n) = self.pad, self.out_shape
+        return (out[p:p + m, p:p + n] / self.norm).astype(np.float32)
 
     def volume(self, radii):
         return np.stack([self(r) for r in radii])
 
 
-def _calibration(radius, fill_px, sigma):
+def _calibration(radius, fill_px, sigma, presmooth=False):
     """Score of an isolated noise-free disc: the value the scores are divided by."""
     size = int(2 * radius + 8 * sigma + 16)
     yy, xx = np.indices((size, size))
     c = (size - 1) / 2.0
     disc = (((yy - c) ** 2 + (xx - c) ** 2) <= radius ** 2).astype(np.float32)
-    vx, vy = _edge_field(np.pad(disc, 4, mode="edge"), fill_px, sigma, 1e-3)
+    vx, vy = _edge_field(np.pad(disc, 4, mode="edge"), fill_px, sigma, 1e-3, presmooth)
     return float(_CircleScorer(vx, vy, 4)(radius)[int(c), int(c)])
 
 
@@ -218,21 +253,100 @@ def _scales(radius):
     return int(round(radius / 7.5)), max(1.0, radius / 15.0)
 
 
-def _field(img, radii, floor):
+def _pad(img, pad):
+    """``img`` padded by ``pad`` pixels (edge values), and further at the bottom and right to
+    sizes the FFT handles fast."""
+    m, n = img.shape
+    extra = [sp_fft.next_fast_len(k + 2 * pad, real=True) - k - 2 * pad for k in (m, n)]
+    return np.pad(img, ((pad, pad + extra[0]), (pad, pad + extra[1])), mode="edge")
+
+
+def _field(img, radii, floor, presmooth):
     """Padded edge field (vx, vy), the padding and the scorer for radii around median(radii)."""
     fill_px, sigma = _scales(float(np.median(radii)))
     pad = int(max(radii) + 4 * sigma + 2)
-    vx, vy = _edge_field(np.pad(img, pad, mode="edge"), fill_px, sigma, floor)
-    return vx, vy, pad, _calibration(float(np.median(radii)), fill_px, sigma)
+    vx, vy = _edge_field(_pad(img, pad), fill_px, sigma, floor, presmooth)
+    return vx, vy, pad, _calibration(float(np.median(radii)), fill_px, sigma, presmooth)
 
 
-def _score_volume(img, radii, floor):
+def _score_volume(img, radii, floor, presmooth):
     """Scores of shape (len(radii), M, N), with scales set by the median radius."""
-    vx, vy, pad, norm = _field(img, radii, floor)
-    return _CircleScorer(vx, vy, pad, norm).volume(radii)
+    vx, vy, pad, norm = _field(img, radii, floor, presmooth)
+    return _CircleScorer(vx, vy, pad, norm, img.shape).volume(radii)
 
 
-def _dominant_radius(img, lo, hi, threshold, floor):
+class _Bands:
+    """Edge fields and scorers over bands of radii, each with filling and smoothing of its own.
+
+    The radii are split into bands no wider than a factor ``ratio``, so that a wide range
+    of sizes (a thick measurement volume) is searched with the fringe filling and smoothing
+    each size needs; a range within the size prior is one band.
+    """
+
+    def __init__(self, img, radii, floor, ratio, presmooth):
+        self.radii = np.asarray(radii, dtype=float)
+        band = np.zeros(self.radii.size, int)
+        if np.isfinite(ratio):
+            band = np.floor(np.log(self.radii / self.radii[0]) / math.log(ratio) + 1e-9).astype(int)
+        self.groups = [np.nonzero(band == k)[0] for k in np.unique(band)]
+        self.pad = int(self.radii[-1] + 4 * _scales(self.radii[-1])[1] + 2)
+        self.shape = img.shape
+        self.fields = []
+        for g in self.groups:
+            r_ref = float(np.median(self.radii[g]))
+            fill_px, sigma = _scales(r_ref)
+            vx, vy = _edge_field(_pad(img, self.pad), fill_px, sigma, floor(sigma), presmooth)
+            self.fields.append((vx, vy, sigma, _calibration(r_ref, fill_px, sigma, presmooth)))
+
+    def volume(self):
+        """Scores of shape (len(radii), M, N)."""
+        return np.concatenate([
+            _CircleScorer(vx, vy, self.pad, norm, self.shape).volume(self.radii[g])
+            for g, (vx, vy, _, norm) in zip(self.groups, self.fields)])
+
+    def explain(self, boxes):
+        """Cut the rims of ``boxes`` out of every band's edge field."""
+        self.masks = []
+        for vx, vy, sigma, _ in self.fields:
+            mask = np.zeros(vx.shape, np.float32)
+            _explain(vx, vy, boxes, self.pad, _RIM_HALF_WIDTH_PX + sigma, mask)
+            self.masks.append(mask)
+
+    def visible(self):
+        """Share of each circle (len(radii), M, N) outside the rims cut out by ``explain``.
+
+        One FFT correlation of the cut-out mask with the unit-mean ring (Fourier transform
+        ``J0(2 pi r k)``), spread by the same Gaussian as the scoring ring, at every third
+        radius and at the last of each band, linearly interpolated between (the cut-out
+        bands are several pixels wide, so the share changes slowly with the radius).
+        """
+        out = []
+        for g, mask in zip(self.groups, self.masks):
+            m, n = mask.shape
+            ky = sp_fft.fftfreq(m).astype(np.float32)[:, None]
+            kx = sp_fft.rfftfreq(n).astype(np.float32)[None, :]
+            k = np.hypot(kx, ky)
+            fm = sp_fft.rfft2(mask, workers=-1)
+            blur = np.exp(-2.0 * np.pi ** 2 * _RING_WIDTH_PX ** 2 * k ** 2)
+            p, (mm, nn) = self.pad, self.shape
+            radii = self.radii[g]
+            at = sorted(set(range(0, radii.size, 3)) | {radii.size - 1})
+            vis = []
+            for i in at:
+                filt = (special.j0(2.0 * np.pi * radii[i] * k) * blur).astype(np.float32)
+                cov = sp_fft.irfft2(filt * fm, s=(m, n), workers=-1)[p:p + mm, p:p + nn]
+                vis.append(1.0 - np.clip(cov, 0.0, 1.0))
+            for i in range(radii.size):
+                j = min(int(np.searchsorted(at, i, side="right")) - 1, len(at) - 2)
+                if j < 0:
+                    out.append(vis[0])
+                    continue
+                w = (radii[i] - radii[at[j]]) / (radii[at[j + 1]] - radii[at[j]])
+                out.append((1.0 - w) * vis[j] + w * vis[j + 1])
+        return np.stack(out).astype(np.float32)
+
+
+def _dominant_radius(img, lo, hi, threshold, floor, presmooth):
     """Dominant PI radius (pixels) of the frame, searched over [lo, hi]; None if unclear."""
     n = max(2, int(math.ceil(math.log(hi / lo) / _COARSE_STEP)) + 1)
     radii = np.geomspace(lo, hi, n)
@@ -247,7 +361,7 @@ def _dominant_radius(img, lo, hi, threshold, floor):
         sel = radii[(radii >= a) & (radii < b)]
         if sel.size == 0:
             continue
-        vol = _score_volume(img, sel, floor)
+        vol = _score_volume(img, sel, floor, presmooth)
         idx = vol.argmax(axis=0)
         top = np.take_along_axis(vol, idx[None], axis=0)[0]
         better = top > best_score
@@ -316,8 +430,12 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     system : object, optional
         Optical system giving the expected PI size: ``system.d_pi(z)`` (PI diameter on the
         sensor in metres at depth ``z`` in metres) and ``system.pixel_pitch`` (metres). Used
-        only for the radius bounds not given explicitly, over ``z_range_m`` (or
-        ``system.z_range``), with a 10 % margin.
+        for the radius bounds not given explicitly, over ``z_range_m`` (or
+        ``system.z_range``), with a 10 % margin; a range so derived is searched whole (it is
+        the size prior: ``size_spread`` does not narrow it), in bands of radii with their
+        own fringe filling and smoothing. With a system, of two boxes on one row, of one
+        diameter and less than 1.5 radii apart (one particle's two glare-point discs, offset
+        along the scattering plane x), the dimmer is dropped.
     min_radius_px, max_radius_px : float, optional
         Range of PI radii to search (pixels). Default 8 and 64 pixels (PI diameters 16 to 128
         pixels). ``min_radius_px >= 3``, ``max_radius_px >= min_radius_px``.
@@ -329,7 +447,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     size_spread : float or None, optional
         PIs within a frame are assumed to have radii within a factor ``1 + size_spread`` of
         the frame's dominant radius (found in a first pass). Default 0.25; ``None`` searches
-        the whole radius range with no size prior. In [0.05, 10].
+        the whole radius range with no size prior. In [0.05, 10]. Not used when the radius
+        range comes from ``system``.
     min_separation : float, optional
         Smallest centre distance between two PIs, as a fraction of the dominant radius.
         Default 0.25 (two PIs may overlap by most of their area). In [0.05, 2].
@@ -345,17 +464,21 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         ``threshold`` alone.
     research : float or None, optional
         Second pass: the rims of the PIs found are removed from the edge field and the frame
-        is searched again down to a score of ``research * threshold``; a circle found then is
-        kept only if, in at least 80 % of the angular sectors around it, the frame is brighter
-        just inside its rim than just outside. Default 0.8; ``None`` skips the second pass.
-        In [0.1, 1].
+        is searched again down to a score of ``research * threshold`` (in a frame without
+        significant pixel noise, a circle at least 60 % outside the removed rims is scored
+        over that part); a circle found then is kept only if, in at least 80 % of the angular
+        sectors around it, the frame is brighter just inside its rim than just outside, and
+        that step stands 5 standard errors above the pixel noise. Default 0.8; ``None`` skips
+        the second pass. In [0.1, 1].
 
     Returns
     -------
     list of Box
         One box per PI: those of the first pass, strongest first, then those of the second;
         ``score`` is the circle score clipped to [0, 1] (in the second pass, of the field
-        without the first-pass rims).
+        without the first-pass rims). ``d_px`` is the diameter of the geometric rim, where
+        the intensity is a quarter of the way up from outside to inside (the field at half):
+        for a coherent PI 2-6 px more than the steepest drop.
 
     Raises
     ------
@@ -395,41 +518,103 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         # times the filter's white-noise gain 1/(sqrt(8 pi) sigma^2); never exactly zero.
         return max(q / math.sqrt(12.0), 1e-6 * span) / (math.sqrt(8.0 * math.pi) * sigma ** 2)
 
+    # Pixel noise well above the grey-level quantisation: smooth before the closing.
+    noise = max(_pixel_noise(img), q / math.sqrt(12.0))
+    noisy = noise > _NOISY * max(q / math.sqrt(12.0), 1e-6 * span)
     r0 = None
-    if size_spread is not None and hi > lo * (1 + size_spread) ** 2:
+    # A depth range given through the system is the size prior: PIs may have any radius in
+    # it (a thick volume gives a wide spread of sizes), so it is not narrowed further.
+    from_system = system is not None and (min_radius_px is None or max_radius_px is None)
+    if (size_spread is not None and not from_system
+            and hi > lo * (1 + size_spread) ** 2):
         # The size only needs the clearest PIs: find it on a frame binned to keep the
         # smallest radius at >= 4 pixels, which is several times faster.
         f = int(min(4, max(1, lo // 4)))
         m_f, n_f = img.shape[0] // f * f, img.shape[1] // f * f
         binned = img[:m_f, :n_f].reshape(m_f // f, f, n_f // f, f).mean(axis=(1, 3))
-        r0 = _dominant_radius(binned, lo / f, hi / f, threshold, floor(_scales(lo / f)[1]) / f)
+        r0 = _dominant_radius(binned, lo / f, hi / f, threshold, floor(_scales(lo / f)[1]) / f,
+                              noisy)
         r0 = None if r0 is None else r0 * f
     if r0 is not None:
         lo, hi = max(lo, r0 / (1 + size_spread)), min(hi, r0 * (1 + size_spread))
     # Radius steps of at most one pixel: finer than the ring width, so no circle falls between.
     radii = np.linspace(lo, hi, max(3, int(math.ceil(hi - lo)) + 1))
+    # A system's depth range may span sizes that need different fringe filling and smoothing;
+    # otherwise one scale, set by the median radius, serves the whole (narrow) range.
+    bands = _Bands(img, radii, floor, _BAND_RATIO if from_system else np.inf, noisy)
+    vol = bands.volume()
     r_ref = float(np.median(radii))
-    vx, vy, pad, norm = _field(img, radii, floor(_scales(r_ref)[1]))
-    vol = _CircleScorer(vx, vy, pad, norm).volume(radii)
     min_dist = max(1, int(round(min_separation * r_ref)))
     boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, threshold), min_dist,
                     threshold, false_rate, edge_tolerance, [])
+    # Intensity check of the first pass in a noisy frame, where noise and the noisy arcs of
+    # neighbours make circles that the mirror test lets through: a PI is brighter just inside
+    # its rim than just outside in most directions (sector test), or its step across the rim
+    # stands out of the pixel noise. Where the pixel noise is negligible the check is skipped.
+    smooth = ndi.gaussian_filter(img, 1.0)
+    if noisy:
+        boxes = [b for b in boxes if _step_fraction(smooth, b) >= _STEP_FRACTION
+                 or _step_z(img, b, noise) >= _Z_MIN]
     if research is not None and boxes:
         # Explain and re-search: the rims of the PIs found so far account for the strongest
         # edges; without them, circles made of their arcs vanish, and a dim PI beside or under
         # them is left with its own rim only. The lower threshold lets in noise circles as
         # well, which the intensity step across the rim (wider than the edge field's thin
         # ridge) sorts out, in place of the mirror test, which is pessimistic at that level.
-        _explain(vx, vy, boxes, pad, _RIM_HALF_WIDTH_PX + _scales(r_ref)[1])
-        vol = _CircleScorer(vx, vy, pad, norm).volume(radii)
+        bands.explain(boxes)
+        vol = bands.volume()
+        if not noisy:
+            # A dim PI in a cluster crosses the rims of brighter neighbours, whose edges are
+            # now cut out: score it over the rest of its circle, where at least _MIN_VISIBLE
+            # of it is left. In a noisy frame the noise of a partial mean grows as the part
+            # shrinks, and the rescaling lets noise circles in (measured on synthetic frames).
+            vis = bands.visible()
+            vol = np.where(vis >= _MIN_VISIBLE, vol / np.maximum(vis, 1e-6), vol)
         low = research * threshold
         n_first = len(boxes)
         boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, low), min_dist, low,
                         None, edge_tolerance, boxes)
-        smooth = ndi.gaussian_filter(img, 1.0)
         boxes = boxes[:n_first] + [b for b in boxes[n_first:]
-                                   if _step_fraction(smooth, b) >= _STEP_FRACTION]
+                                   if _step_fraction(smooth, b) >= _STEP_FRACTION
+                                   and _step_z(img, b, noise) >= _Z_MIN]
+    if system is not None:
+        boxes = _drop_glare_partners(smooth, boxes)
+    boxes = [_rim_radius(smooth, b) for b in boxes]
     return boxes
+
+
+def _drop_glare_partners(img, boxes):
+    """``boxes`` without the dimmer disc of each pair that one particle's glare points make.
+
+    A particle's PI is the union of one defocused disc per glare point: discs of the same
+    diameter (same depth), offset along the scattering plane (the sensor's x axis) by a
+    fraction of the particle's image. Of two boxes on the same row (within 2 px or 5 % of the
+    radius), of the same diameter (within 2 px or 5 %) and less than 1.5 radii apart, the one
+    whose disc is dimmer (mean of the frame over 0.8 radii) is that particle's weaker glare
+    point, not a particle of its own.
+    """
+    if len(boxes) < 2:
+        return boxes
+    level = []
+    for b in boxes:
+        r = 0.4 * b.d_px
+        m, n = img.shape
+        r0, r1 = max(int(b.y_px - r), 0), min(int(b.y_px + r) + 2, m)
+        c0, c1 = max(int(b.x_px - r), 0), min(int(b.x_px + r) + 2, n)
+        yy, xx = np.ogrid[r0:r1, c0:c1]
+        disc = np.hypot(yy - b.y_px, xx - b.x_px) <= r
+        level.append(float(img[r0:r1, c0:c1][disc].mean()) if disc.any() else -np.inf)
+    order = np.argsort(-np.array(level), kind="stable")
+    kept = []
+    for i in order:
+        b = boxes[i]
+        tol = max(2.0, 0.05 * b.d_px)
+        if any(abs(b.y_px - k.y_px) <= tol and abs(b.d_px - k.d_px) <= tol
+               and abs(b.x_px - k.x_px) < 0.75 * (b.d_px + k.d_px) / 2 for k in kept):
+            continue
+        kept.append(b)
+    keep = {id(b) for b in kept}
+    return [b for b in boxes if id(b) in keep]
 
 
 def _step_fraction(img, box, sectors=32):
@@ -451,8 +636,85 @@ def _step_fraction(img, box, sectors=32):
     return float(np.mean(band(0.7, 0.95) > band(1.05, 1.3)))
 
 
-def _explain(vx, vy, boxes, pad, half_width):
-    """Zero the edge field (in place) within ``half_width`` pixels of each box's rim."""
+def _pixel_noise(img):
+    """Robust standard deviation of the pixel noise, from differences of neighbouring pixels."""
+    d = np.diff(img, axis=1).ravel()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
+
+
+def _step_z(img, box, noise, sectors=16):
+    """Median over sectors of (mean over 0.6-0.9 radii - mean over 1.1-1.4 radii), in units
+    of its standard error from the pixel noise.
+
+    The median over angular sectors ignores sectors where a brighter neighbour lights the
+    outside band (fewer than half of them), so a PI in an overlap cluster keeps its score.
+    """
+    r = 0.5 * box.d_px
+    m, n = img.shape
+    r0, r1 = max(int(box.y_px - 1.4 * r) - 1, 0), min(int(box.y_px + 1.4 * r) + 2, m)
+    c0, c1 = max(int(box.x_px - 1.4 * r) - 1, 0), min(int(box.x_px + 1.4 * r) + 2, n)
+    yy, xx = np.ogrid[r0:r1, c0:c1]
+    dy, dx = yy - box.y_px, xx - box.x_px
+    rad = np.hypot(dy, dx) / r
+    sector = (np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * sectors).astype(int)
+              % sectors)
+    sub = img[r0:r1, c0:c1]
+    a, o = (rad >= 0.6) & (rad <= 0.9), (rad >= 1.1) & (rad <= 1.4)
+    na = np.bincount(sector[a], minlength=sectors)
+    no = np.bincount(sector[o], minlength=sectors)
+    ok = (na > 0) & (no > 0)
+    if ok.sum() < sectors // 2:
+        return np.inf  # mostly outside the frame: no judgement
+    diff = (np.bincount(sector[a], sub[a], sectors)[ok] / na[ok]
+            - np.bincount(sector[o], sub[o], sectors)[ok] / no[ok])
+    # The median of K sector means has about pi/2 times the variance of their mean.
+    se = max(noise, 1e-12) * math.sqrt(0.5 * math.pi * (1.0 / na[ok].sum() + 1.0 / no[ok].sum()))
+    return float(np.median(diff) / se)
+
+
+def _rim_radius(img, box):
+    """``box`` with its diameter moved to the PI's geometric rim, a quarter of the way up.
+
+    The edge field finds the steepest intensity drop. A PI is a coherent image of the
+    aperture: at the geometric rim the field has fallen to half its value inside, so the
+    intensity to a quarter (Fresnel's knife edge), and the blurred rim's steepest drop lies
+    inside it. The rim is taken where the median over directions of the intensity profile
+    first falls below outside + 0.25 (inside - outside), inside the median over 0.55-0.85
+    radii and outside the median over 1.2-1.5 radii; the median over directions ignores
+    neighbours covering less than half the rim. The box is returned unchanged where that step
+    is not clear of the profile's noise or the crossing is not within 0.85-1.25 radii.
+    """
+    r = 0.5 * box.d_px
+    n_theta = int(np.clip(round(2.0 * np.pi * r / 2.0), 32, 256))
+    theta = np.linspace(0.0, 2.0 * np.pi, n_theta, endpoint=False)
+    rho = np.arange(0.5 * r, 1.5 * r + 0.25, 0.25)
+    yy = box.y_px + rho[:, None] * np.sin(theta)[None, :]
+    xx = box.x_px + rho[:, None] * np.cos(theta)[None, :]
+    prof = np.median(ndi.map_coordinates(img, [yy, xx], order=1, mode="nearest"), axis=1)
+    inside = np.median(prof[(rho >= 0.55 * r) & (rho <= 0.85 * r)])
+    out_band = prof[(rho >= 1.2 * r) & (rho <= 1.5 * r)]
+    outside = np.median(out_band)
+    noise = 1.4826 * np.median(np.abs(out_band - outside))
+    if not inside - outside > _RIM_CONTRAST * max(noise, 1e-12):
+        return box
+    level = outside + _RIM_LEVEL * (inside - outside)
+    start = int(np.searchsorted(rho, 0.85 * r))
+    below = np.nonzero(prof[start:] < level)[0]
+    if below.size == 0:
+        return box
+    k = start + int(below[0])
+    if k == 0:
+        return box
+    frac = (prof[k - 1] - level) / max(prof[k - 1] - prof[k], 1e-12)
+    rim = rho[k - 1] + frac * (rho[k] - rho[k - 1])
+    if not 0.85 * r <= rim <= 1.25 * r:
+        return box
+    return Box(box.x_px, box.y_px, 2.0 * rim, score=box.score)
+
+
+def _explain(vx, vy, boxes, pad, half_width, mask=None):
+    """Zero the edge field (in place) within ``half_width`` pixels of each box's rim; mark
+    those pixels 1 in ``mask`` if given."""
     m, n = vx.shape
     for b in boxes:
         cx, cy, r = b.x_px + pad, b.y_px + pad, 0.5 * b.d_px
@@ -462,6 +724,8 @@ def _explain(vx, vy, boxes, pad, half_width):
         ring = np.abs(np.hypot(yy - cy, xx - cx) - r) <= half_width
         vx[r0:r1, c0:c1][ring] = 0.0
         vy[r0:r1, c0:c1][ring] = 0.0
+        if mask is not None:
+            mask[r0:r1, c0:c1][ring] = 1.0
 
 
 def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, boxes):

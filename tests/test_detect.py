@@ -90,7 +90,8 @@ def test_fringes_do_not_split_a_large_bright_pi():
 
 def test_second_pass_finds_dim_pi_under_bright_one():
     # A PI of mean level 2 over noise sigma 3, its disc half covered by a PI 37 times brighter:
-    # the first pass alone misses it; with that PI's rim removed, the second pass finds it.
+    # the first pass alone mostly misses it (2 of 5 draws since the frame is smoothed before
+    # the closing, 0 before); with that PI's rim removed, the second pass finds it.
     dim = (280.0, 215.0, 27.0, 4, 7.5, 0.25)
     pis = PIS + [(250.0, 200.0, 27.5, 150, 6.5, 0.1), dim]
     with_pass = without_pass = 0
@@ -100,7 +101,7 @@ def test_second_pass_finds_dim_pi_under_bright_one():
         with_pass += len(match_circles(as_array(boxes), gt[-1:], 5.0))
         without_pass += len(match_circles(as_array(detect(img, research=None)), gt[-1:], 5.0))
         assert len(match_circles(as_array(boxes), gt, 10.0)) >= len(gt) - 1
-    assert with_pass >= 3 and without_pass <= 1, (with_pass, without_pass)
+    assert with_pass >= 4 and with_pass >= without_pass + 2, (with_pass, without_pass)
 
 
 def test_uint8_and_float_give_same_boxes():
@@ -137,6 +138,116 @@ def test_radius_range_from_system():
     assert len(pairs) == len(gt)
     with pytest.raises(ValueError, match="d_pi"):
         detect(img, object(), z_range_m=(1e-3, 2e-3))
+
+
+def test_wide_system_range_keeps_small_and_large_pis():
+    # A system whose depth range spans radii 13-40 px: the range is not narrowed to one size,
+    # and each size is scored with its own filling and smoothing.
+    class System:
+        pixel_pitch = 6.45e-6
+
+        def d_pi(self, z):
+            return 2 * 40.0 * self.pixel_pitch * z / 6e-3   # 13.3 px at 2 mm, 40 px at 6 mm
+
+    pis = [(100.0, 100.0, 15.0, 100, 4.0, 0.1), (260.0, 120.0, 38.0, 80, 7.0, -0.2),
+           (420.0, 110.0, 24.0, 60, 5.5, 0.2)]
+    img, gt = synthetic_frame(5, pis=pis, shape=(240, 520))
+    det = as_array(detect(img, System(), z_range_m=(2e-3, 6e-3)))
+    pairs = match_circles(det, gt, 5.0)
+    assert sorted(pairs[:, 1]) == [0, 1, 2]
+    d_err = np.abs(det[pairs[:, 0], 2] - gt[pairs[:, 1], 2]) / gt[pairs[:, 1], 2]
+    assert d_err.max() < 0.05
+    assert len(det) == 3
+
+
+def test_glare_partner_dropped_with_a_system():
+    # One particle's two glare-point discs: same diameter, same row, 0.8 radii apart, the
+    # second 6 times dimmer. With a system the detector reports the brighter disc only;
+    # without one, both (they could be two particles).
+    class System:
+        pixel_pitch = 6.45e-6
+        z_range = (3.0e-3, 4.0e-3)
+
+        def d_pi(self, z):
+            return 2 * 27.0 * self.pixel_pitch * z / 3.5e-3
+
+    pis = [(150.0, 120.0, 27.0, 120, 7.0, 0.0), (171.6, 120.0, 27.0, 20, 7.0, 0.0)]
+    img, gt = synthetic_frame(6, noise=1.0, pis=pis, shape=(240, 320))
+    alone = as_array(detect(img))
+    assert len(match_circles(alone, gt, 4.0)) == 2
+    with_system = as_array(detect(img, System()))
+    assert len(with_system) == 1 and len(match_circles(with_system, gt[:1], 2.0)) == 1
+
+
+def _bubble_frame(seed, noise_var):
+    """The frame of `ipicl demo` (6 bubbles, 2-5 mm) and each bubble's brightest glare disc."""
+    from ipicl import presets, synth
+    from ipicl.plots import pi_circles
+
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=6, shape=(256, 320), seed=seed, z_range=(2e-3, 5e-3),
+                                   noise_var=noise_var, noise_mean=0.05)
+    seen = pi_circles(system, truth, img.shape)
+    em = truth.emitters(system)
+    power = np.abs(em.amplitude) ** 2
+    bright = np.array([power[em.group == i].max() for i in range(len(truth))])
+    return system, img, seen, bright / bright.max()
+
+
+def test_demo_bubbles_found_at_their_brightest_glare_disc():
+    # Every bubble of the demo frame whose disc lies in the frame and is at least a quarter as
+    # bright as the brightest is found within 2 px in centre and diameter (before: diameters
+    # 5-20 px small, two bubbles missed); no box is far from every bubble.
+    system, img, seen, rel = _bubble_frame(7, 0.01)
+    m, n = img.shape
+    r = seen[:, 2] / 2
+    inside = ((seen[:, 0] >= r) & (seen[:, 1] >= r) & (seen[:, 0] + r <= n - 1)
+              & (seen[:, 1] + r <= m - 1))
+    want = seen[inside & (rel >= 0.25)]
+    assert len(want) == 4
+    boxes = detect(img, system, z_range_m=(2e-3, 5e-3))
+    det = np.array([[b.x_px, b.y_px, b.d_px] for b in boxes])
+    for x, y, d in want:
+        err = np.hypot(det[:, 0] - x, det[:, 1] - y)
+        k = int(np.argmin(err))
+        assert err[k] <= 2.0 and abs(det[k, 2] - d) <= 2.0, (x, y, d, det[k])
+    far = np.hypot(det[:, None, 0] - seen[None, :, 0], det[:, None, 1] - seen[None, :, 1]).min(1)
+    assert far.max() < 15.0
+
+
+def test_isolated_bubble_diameter_unbiased():
+    # The rim is placed where the intensity is a quarter of the way up the step (the field at
+    # half): the diameter matches d_PI to 1.5 px from 30 to 88 px (the steepest drop alone
+    # gave 4-7 px small).
+    import ipicl
+    from ipicl import presets
+    from ipicl.plots import pi_circles
+    from ipicl.render import render
+
+    system = presets.bubble_tank()
+    shape = (224, 224)
+    for z in (2e-3, 4e-3, 6e-3):
+        x, y = system.from_pixels(112.0, 112.0, z, shape)
+        p = ipicl.Particles(np.array([x]), np.array([y]), np.array([z]), np.array([50e-6]))
+        img = render(system, p, shape, backend="numpy")
+        col, row, d = pi_circles(system, p, shape)[0]
+        (box,) = detect(img / img.max(), min_radius_px=0.35 * d, max_radius_px=0.65 * d)
+        assert abs(box.d_px - d) < 1.5 and np.hypot(box.x_px - col, box.y_px - row) < 1.0, (z, box)
+
+
+def test_noisy_bubble_frame_precision_and_recall():
+    # At the paper's noise level (variance 0.1 of the frame maximum, clipped) on the demo
+    # frames of seeds 9 and 10: at least 8 of the 12 bubbles found, at most 2 false boxes
+    # (before: 6 found, 6 false).
+    found = n_det = 0
+    for seed in (9, 10):
+        system, img, seen, rel = _bubble_frame(seed, 0.1)
+        boxes = detect(img, system, z_range_m=(2e-3, 5e-3))
+        det = as_array(boxes)
+        gt = np.c_[seen[:, :2], seen[:, 2] / 2]
+        found += len(match_circles(det, gt, 5.0))
+        n_det += len(det)
+    assert found >= 8 and n_det - found <= 2, (found, n_det)
 
 
 @pytest.mark.parametrize("bad, kwargs, name", [
@@ -207,10 +318,10 @@ def test_labelme_malformed(tmp_path, doc, message):
         boxes_from_labelme(p)
 
 
-# Overall F1 measured on the six fj_ipi frames with the default settings is 0.839
-# (bench/results/detection.md; 0.831 without the second pass); the test allows a small margin
-# below it.
-REAL_F1_MIN = 0.825
+# Overall F1 measured on the six fj_ipi frames with the default settings is 0.848
+# (bench/results/detection.md; 0.828 without the second pass, 0.839 before the changes of
+# December 2026); the test allows a small margin below it.
+REAL_F1_MIN = 0.835
 
 
 def test_real_frames_f1():
