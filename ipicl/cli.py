@@ -123,24 +123,24 @@ def _demo_fit(args):
     # a detector sees the brightest glare point's disc, w d / 2 from the particle centre
     seen = [ipicl.Box(*map(float, c)) for c in pi_circles(system, truth, img.shape)]
     t0 = time.perf_counter()
-    detected = detect(img, system, z_range_m=z_range)
+    # the fit uses what the frame shows of a PI cut by its edge: keep those detections
+    detected = detect(img, system, z_range_m=z_range, edge_tolerance=1.0)
     t_detect = time.perf_counter() - t0
-    found = _match(detected, seen, u)
     print(f"synthetic frame: {len(truth)} bubbles, 320 x 256 px, noise variance {args.noise_var:g} "
           f"(bubble_tank preset, seed {args.seed}) in {t_synth:.1f} s")
     settings = dict(polish=not args.fast)
-    if all(f is not None for f in found):
-        boxes = [detected[f] for f in found]
+    if detected and not args.true_boxes:
+        boxes = detected
         settings["box_reference"] = "brightest"
-        print(f"boxes: detected ({len(detected)} found in {t_detect:.2f} s; every bubble's brightest glare-point "
-              f"disc within {u:g} px)")
+        found = _match(detected, seen, u)
+        print(f"boxes: {len(detected)} detected in {t_detect:.2f} s; {sum(f is not None for f in found)} of "
+              f"{len(truth)} bubbles' brightest glare-point discs found within {u:g} px")
     else:
         rng = np.random.default_rng(args.seed)
         boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2])
                  for b, e in zip(true_boxes, rng.uniform(-1, 1, (len(true_boxes), 3)))]
-        hit = sum(f is not None for f in found)
-        print(f"boxes: the TRUE boxes with uniform +-1 px errors (the detector found {hit} of {len(truth)} "
-              f"bubbles within {u:g} px, {len(detected)} boxes in {t_detect:.2f} s)")
+        found = list(range(len(truth)))
+        print(f"boxes: the TRUE boxes with uniform +-1 px errors ({'--true-boxes' if args.true_boxes else 'nothing detected'})")
     sweeps = 1 if args.fast else 2
     res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, **settings)
     print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s ({res.seconds / len(boxes):.1f} s per particle; "
@@ -148,13 +148,24 @@ def _demo_fit(args):
     print(f"{'id':>3} {'d true':>8} {'d fit':>8} {'err':>7}   {'z true':>7} {'z fit':>7} {'err':>7}  status")
     print(f"{'':>3} {'(um)':>8} {'(um)':>8} {'(um)':>7}   {'(mm)':>7} {'(mm)':>7} {'(um)':>7}")
     p = res.particles
+    d_err, z_err = [], []
     for i in range(len(truth)):
-        print(f"{i:3d} {truth.d[i] * 1e6:8.2f} {p.d[i] * 1e6:8.2f} {(p.d[i] - truth.d[i]) * 1e6:+7.2f}   "
-              f"{truth.z[i] * 1e3:7.3f} {p.z[i] * 1e3:7.3f} {(p.z[i] - truth.z[i]) * 1e6:+7.1f}  {res.status[i]}")
-    ok = np.array([s != "failed" for s in res.status])
-    if ok.any():
-        print(f"median |d error| {np.median(np.abs(p.d - truth.d)[ok]) * 1e6:.2f} um, "
-              f"median |z error| {np.median(np.abs(p.z - truth.z)[ok]) * 1e6:.1f} um")
+        j = found[i]
+        if j is None:
+            print(f"{i:3d} {truth.d[i] * 1e6:8.2f} {'':>8} {'':>7}   {truth.z[i] * 1e3:7.3f} {'':>7} {'':>7}  not detected")
+            continue
+        print(f"{i:3d} {truth.d[i] * 1e6:8.2f} {p.d[j] * 1e6:8.2f} {(p.d[j] - truth.d[i]) * 1e6:+7.2f}   "
+              f"{truth.z[i] * 1e3:7.3f} {p.z[j] * 1e3:7.3f} {(p.z[j] - truth.z[i]) * 1e6:+7.1f}  {res.status[j]}")
+        if res.status[j] != "failed":
+            d_err.append(abs(p.d[j] - truth.d[i]))
+            z_err.append(abs(p.z[j] - truth.z[i]))
+    extra = sorted(set(range(len(boxes))) - {j for j in found if j is not None})
+    for j in extra:
+        print(f"  - {'':>8} {p.d[j] * 1e6:8.2f} {'':>7}   {'':>7} {p.z[j] * 1e3:7.3f} {'':>7}  "
+              f"{res.status[j]}, no bubble there (false detection)")
+    if d_err:
+        print(f"median |d error| {np.median(d_err) * 1e6:.2f} um, median |z error| {np.median(z_err) * 1e6:.1f} um "
+              f"over the {len(d_err)} fitted bubbles")
     out = Path(args.out or "ipicl-demo-fit.png")
     out.parent.mkdir(parents=True, exist_ok=True)
     fc, fr = system.to_pixels(p.x, p.y, p.z, img.shape)
@@ -485,6 +496,8 @@ examples:
                    help="noise variance of the fitted frame, in units of its maximum (default %(default)s)")
     p.add_argument("--seed", type=int, default=7, help="seed of the fitted frame (default %(default)s)")
     p.add_argument("--fast", action="store_true", help="fit without polish, one sweep")
+    p.add_argument("--true-boxes", action="store_true",
+                   help="fit from the true boxes with +-1 px errors instead of the detector's")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("system", help="optical system files", description="Inspect optical system files.",

@@ -752,11 +752,12 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     return _solve(prob, st, t0)
 
 
-def _solve(prob, st, t0, start=None, refine_only=False):
+def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
     """Run the stages on a prepared problem.
 
     ``start`` (x, y, z, d) replaces the box guess (the global d search then runs at that
-    position); ``refine_only`` runs only the last stage from ``start``.
+    position); ``refine_only`` runs only the last stage from ``start``, with ``rescreen`` the
+    global diameter search's other basins at ``start`` as its alternatives.
     """
     if start is None:
         initial = dict(x=prob.x0, y=prob.y0, z=prob.z0)
@@ -764,8 +765,11 @@ def _solve(prob, st, t0, start=None, refine_only=False):
         initial = dict(zip("xyzd", (float(v) for v in start)))
     try:
         if refine_only and start is not None and st.polish:
-            return _finish(prob, st, t0, initial, *_refine(prob, st, np.clip(np.asarray(start, float),
-                                                                               prob.lower, prob.upper)))
+            p0 = np.clip(np.asarray(start, float), prob.lower, prob.upper)
+            others = []
+            if rescreen and st.polish_functional == "residual":
+                others = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
+            return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
             if st.box_reference == "brightest":

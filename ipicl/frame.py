@@ -8,9 +8,10 @@ The paper optimises all 4N parameters of a frame at once. Here:
   no-interference image of all the others are rendered once on that particle's window and kept,
   so one evaluation re-renders a single particle (``_Background``).
 * **Schedule.** Particles are fitted brightest first (a dim PI next to a bright one is fitted
-  with the bright one already in the model); a second sweep refits each particle with all the
-  others in place from its previous estimate (its diameter searched again: the background changed);
-  further sweeps run only the final stage, a Gauss-Seidel polish of the cluster.
+  with the bright one already in the model); a second sweep refits each particle's final stage
+  with all the others in place from its previous estimate, the global diameter search's other
+  basins screened again (the background changed); further sweeps run only the final stage, a
+  Gauss-Seidel polish of the cluster.
 * **Joint polish.** Last, a cluster of up to ``joint_max`` particles is refined on all its 4N
   parameters at once (least-squares residual of the cluster's window, each d held to its fringe
   branch): one-at-a-time sweeps stop where two overlapping particles would have to move together.
@@ -213,9 +214,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         Trust interval of each box's centre and diameter (pixels).
     sweeps : int
         Passes over each cluster: the first fits brightest first with the particles fitted so far
-        as background; the second refits each particle with all the others in place (global
-        diameter search included); later ones run only the final stage (interference image).
-        A particle alone in its cluster is fitted once.
+        as background; the second refits each particle's final stage (interference image) from
+        its previous estimate with all the others in place, the global diameter search's basins
+        screened again; later ones run only the final stage. A particle alone in its cluster is
+        fitted once.
     split : bool
         Solve overlap clusters independently (False: the whole frame is one cluster).
     margin_px : float, optional
@@ -288,7 +290,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                                           {}, 0, time.perf_counter() - ti, {}, f"ValueError: {exc}")
                     continue
                 start = None if sweep == 0 or est[i] is None else est[i]
-                fit = _solve(prob, st, ti, start=start, refine_only=sweep >= 2)
+                # later sweeps refine from the previous estimate; the second also screens the
+                # global diameter search's basins under the now complete background
+                fit = _solve(prob, st, ti, start=start, refine_only=start is not None, rescreen=sweep == 1)
                 if fit.status != "failed" or fits[i] is None:
                     fits[i] = fit
                     est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
