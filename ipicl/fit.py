@@ -275,6 +275,9 @@ class _Problem:
         self.x0, self.y0 = float(x0), float(y0)
         self.lower = np.array([min(xa, xb), min(ya, yb), zb[0], st.d_range[0]], dtype=np.float64)
         self.upper = np.array([max(xa, xb), max(ya, yb), zb[1], st.d_range[1]], dtype=np.float64)
+        # what the box marks in x, before _recentre moves it to the particle centre
+        self.x_box = self.x0
+        self.x_box_bounds = (float(self.lower[0]), float(self.upper[0]))
         if window is None:
             window = snippet_window(image.shape, box, u)
         r0, c0, nr, nc = window
@@ -494,22 +497,31 @@ def _global_diameter(prob, st, base=None):
     return [d for _, d in sorted(found)]
 
 
-def _recentre_on_particle(prob, d):
-    """Move the x guess and bounds from the brightest glare point's disc to the particle centre.
+def _bright_shift(prob, d):
+    """x offset (m) from the brightest glare point's image to the particle centre, for diameter d.
 
-    A glare point at ``w`` (radii, along e_theta = -x) images at ``x_p - w d / 2``; once the global
-    search has a diameter the offset of the brightest one is known.
+    A glare point at ``w`` (radii, along e_theta = -x) images at ``x_p - w d / 2``: the offset of
+    the brightest one depends on the diameter. 0 unless ``box_reference="brightest"``.
     """
     from .scattering import glare_points
 
-    theta = float(prob.system.scattering_angle_at(prob.x0, prob.z0))
+    if prob.st.box_reference != "brightest":
+        return 0.0
+    theta = float(prob.system.scattering_angle_at(prob.x_box, prob.z0))
     g = glare_points(prob.system, d, theta)
     if g.w.size == 0:
-        return
-    shift = 0.5 * d * float(g.w[int(np.argmax(np.abs(g.amplitude)))])
-    prob.x0 += shift
-    prob.lower[0] += shift
-    prob.upper[0] += shift
+        return 0.0
+    return 0.5 * d * float(g.w[int(np.argmax(np.abs(g.amplitude)))])
+
+
+def _recentre(prob, diameters):
+    """Put the x guess at the particle centre for ``diameters[0]`` and widen the x bounds to
+    cover the centre for every one of ``diameters`` (a box marking the brightest glare point's
+    disc, ``box_reference="brightest"``); nothing for boxes centred on the particle."""
+    shifts = [_bright_shift(prob, d) for d in diameters]
+    prob.x0 = prob.x_box + shifts[0]
+    prob.lower[0] = prob.x_box_bounds[0] + min(shifts)
+    prob.upper[0] = prob.x_box_bounds[1] + max(shifts)
 
 
 def _fringe_period(system, d):
@@ -600,7 +612,7 @@ def _fisher_covariance(prob, p, f_min, period):
 def _polish_residual(prob, st, p2, alternatives=()):
     """Stage 3 on the likelihood: start scan, best branch, its neighbours, their weights.
 
-    ``alternatives`` are diameters of other basins of the global search, screened by a short fit
+    ``alternatives`` are starts (x, y, z, d) in other basins of the global search, screened by a short fit
     each. Returns (estimate, uncertainty dict, d width of a branch).
     """
     fun = prob.p_residual
@@ -660,7 +672,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
     start = lattice(scan(p2)) if st.lattice else scan(p2)
     if alternatives:
         screened = [local(start, max(10, st.polish_evals // 3))]
-        screened += [local(scan(np.r_[p2[:3], d]), max(10, st.polish_evals // 3)) for d in alternatives]
+        screened += [local(scan(np.clip(q, lo_all, hi_all)), max(10, st.polish_evals // 3)) for q in alternatives]
         start = min(screened, key=lambda r: r[1])[0]
     period = period_at(start[3])
     width = period / 3 if period else 0.5e-6
@@ -764,20 +776,26 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
     else:
         initial = dict(zip("xyzd", (float(v) for v in start)))
     try:
+        if start is not None:
+            start = np.asarray(start, float)
+            _recentre(prob, [start[3]])
         if refine_only and start is not None and st.polish:
-            p0 = np.clip(np.asarray(start, float), prob.lower, prob.upper)
+            p0 = np.clip(start, prob.lower, prob.upper)
             others = []
             if rescreen and st.polish_functional == "residual":
-                others = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
+                found = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
+                _recentre(prob, [p0[3]] + found)
+                others = [np.r_[p0[0] + _bright_shift(prob, d) - _bright_shift(prob, p0[3]), p0[1:3], d]
+                          for d in found]
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
-            if st.box_reference == "brightest":
-                _recentre_on_particle(prob, cands[0])
-                initial["x"] = prob.x0
+            # the x bounds cover the particle centre whichever candidate is right
+            _recentre(prob, cands)
+            initial["x"] = prob.x0
             p0 = np.array([prob.x0, prob.y0, prob.z0, cands[0]])
         else:
-            p0 = np.clip(np.asarray(start, float), prob.lower, prob.upper)
+            p0 = np.clip(start, prob.lower, prob.upper)
             # the background may have changed since start was found: search d again there
             found = [float(p0[3])] + _global_diameter(prob, st, base=p0[:3])
             cands = sorted(found, key=lambda d: prob.p_dia(np.r_[p0[:3], d]))
@@ -797,7 +815,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             # frequency (d / |B_tot(z)|) to stage 1's z, which P_pos cannot improve on
             scale = abs(float(prob.system.b_tot(p1[2])) / float(prob.system.b_tot(p0[2])))
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
-            others = [d for d in ds[1:] if abs(d - ds[0]) > 1e-6]
+            # another diameter puts the particle centre elsewhere relative to a brightest-disc box
+            others = [np.r_[p1[0] + _bright_shift(prob, d) - _bright_shift(prob, ds[0]), p1[1:3], d]
+                      for d in ds[1:] if abs(d - ds[0]) > 1e-6]
             final, unc = _refine(prob, st, np.r_[p1[:3], ds[0]], alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]

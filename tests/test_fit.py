@@ -5,8 +5,9 @@ import pytest
 
 import ipicl
 import ipicl.scattering
-from ipicl import presets
+from ipicl import presets, synth
 from ipicl.fit import fit_particle
+from ipicl.plots import pi_circles
 
 
 def observed(system, p, shape, noise_std, rng):
@@ -114,3 +115,18 @@ def test_uncertainty_follows_the_noise_and_covers_the_error():
         assert np.all(err < 4 * u), (std, err, u)
         sig[std] = u
     assert np.all(sig[0.2] > 3 * sig[0.02])
+
+
+def test_brightest_box_alternative_diameter_moves_the_centre():
+    # a 265 um bubble whose global diameter search ranks an alias (85 um) first: the true
+    # diameter, second, puts the particle centre 3 px further from the brightest disc than the
+    # alias does, so its screening fit must start (and be allowed) there
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=6, shape=(256, 320), seed=7, z_range=(2e-3, 5e-3), noise_var=0.01,
+                                   noise_mean=0.05)
+    col, row, d_px = pi_circles(system, truth, img.shape)[1]
+    fit = ipicl.fit_particle(img, system, ipicl.Box(float(col), float(row), float(d_px)), box_uncertainty_px=2.0,
+                             box_reference="brightest")
+    # the right basin (the alias is 180 um off); within it noise of variance 0.01 leaves ~1 um
+    assert abs(fit.d - truth.d[1]) < 3e-6
+    assert abs(fit.x - truth.x[1]) < system.object_pixel_size
