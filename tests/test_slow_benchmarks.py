@@ -43,7 +43,7 @@ def test_reduced_table2_frame():
              for c, r, z, (a, b, g) in zip(col, row, truth.z, e)]
     res = ipicl.fit_frame(img, system, boxes)
     err_d = np.abs(res.particles.d - truth.d)
-    # regression bounds at the measured level of bench/results/table2_low_noise.md (issue 5 open:
-    # the paper's 0.72 um median is not reached in dense frames)
+    # regression bounds: this 8-particle frame measured a median of 1.86 um (2026-12-13; the
+    # 80 particles of bench/results/table2_low_noise.md: 0.375 um)
     assert np.median(err_d) < 2e-6
     assert np.sum(err_d > 10e-6) <= 2
