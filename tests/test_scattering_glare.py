@@ -70,6 +70,21 @@ def test_emitter_table_shapes_padding_and_threshold():
     assert strict.sum(axis=1).min() >= 1 and strict.sum() < valid.sum()
 
 
+@pytest.mark.parametrize("system", [DROPLET, BUBBLE])
+def test_single_particle_table_equals_its_row_of_a_batch(system):
+    # one particle takes a shortcut (no sorting, the single-angle ray trace): same glare points
+    rng = np.random.default_rng(4)
+    d = rng.uniform(20e-6, 300e-6, 40)
+    theta = rng.uniform(0.1, 3.0, 40)
+    w, amp, valid = emitter_table(system, d, theta)
+    for i in range(d.size):
+        w1, amp1, valid1 = emitter_table(system, d[i:i + 1], theta[i:i + 1])
+        n = int(valid[i].sum())
+        assert w1.shape == amp1.shape == valid1.shape == (1, n) and valid1.all()
+        assert np.allclose(w1[0], w[i, :n], rtol=1e-11, atol=1e-14)
+        assert np.allclose(amp1[0], amp[i, :n], rtol=1e-11, atol=1e-14 * np.abs(amp[i, :n]).max())
+
+
 def test_emitter_table_matches_direct_evaluation():
     # Interpolation error of the cached magnitude table against direct evaluation, away from
     # caustics (critical angle, rainbow), 10-300 um at 532 nm.

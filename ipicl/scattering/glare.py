@@ -362,6 +362,10 @@ def _emitter_table(m, pol, orders, threshold, x, theta):
     mag = np.abs(amp)
     strongest = mag.max(axis=0)
     valid = rays.exists & (mag > 0.0) & (mag >= threshold * strongest)
+    if x.size == 1:
+        # one particle (every evaluation of a fit): the valid rays in their order, no sorting
+        keep = np.flatnonzero(valid[:, 0])
+        return rays.w[keep, 0][None, :], amp[keep, 0][None, :], np.ones((1, keep.size), bool)
     order = np.argsort(~valid, axis=0, kind="stable")
     g = int(valid.sum(axis=0).max()) if valid.size else 0
     order = order[:g]
