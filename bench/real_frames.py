@@ -129,6 +129,7 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 PIs per frame, 2 noise PIs")
+    ap.add_argument("--free-amplitude", action="store_true", help="fit each PI's brightness (FitSettings.free_amplitude)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "real_frames.md")
     args = ap.parse_args(argv)
     if args.quick:
@@ -139,7 +140,7 @@ def main(argv=None):
         sys.exit(f"no frames under {args.data}")
     system = load_system(SYSTEM_FILE)
     # the settings of this check: ensemble off (no uncertainties) and one sweep, to fit the budget
-    settings = dict(ensemble=0)
+    settings = dict(ensemble=0, free_amplitude=args.free_amplitude)
     sweeps = 1
     rng = np.random.default_rng(args.seed)
     cpu0, wall0 = cpu_seconds(), time.perf_counter()
