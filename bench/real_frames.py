@@ -26,6 +26,7 @@ import argparse
 import datetime
 import platform
 import resource
+import shlex
 import shutil
 import sys
 import tempfile
@@ -296,7 +297,7 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
         f"- Date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"- CPU: {cpu_name()} ({len(__import__('os').sched_getaffinity(0))} cores available); Python "
         f"{platform.python_version()}, numpy {np.__version__}",
-        f"- Command: `PYTHONPATH=. python bench/real_frames.py{' --quick' if args.quick else ''}` (from the "
+        f"- Command: `PYTHONPATH=. python bench/real_frames.py {shlex.join(sys.argv[1:])}`".rstrip("` ") + "` (from the "
         "repository root)",
         "- System: `ipicl/data/systems/fj_ipi.toml` (wavelength, pixel pitch, aperture and sensor distance "
         "are ASSUMED: absolute d and z are not measurements; frequencies are)",
