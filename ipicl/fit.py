@@ -290,19 +290,19 @@ class _Problem:
             raise ValueError("the image is constant inside the box: nothing to fit")
         self.obs_spec = mismatch.spectrum(self.obs, st.pad)
         target = self.obs ** 2 if st.observable == "modulus" else self.obs
-        # centred targets of the closed-form fits: intensity-like and modulus-like images
-        self._phase_target = (target - target.mean()).ravel()
-        self._obs_target = (self.obs - self.obs.mean()).ravel()
+        # centred targets of the closed-form fits (coupling, shares): intensity-like and modulus-like images
+        self._power_target = (target - target.mean()).ravel()
+        self._modulus_target = (self.obs - self.obs.mean()).ravel()
         self.evals = 0
 
-    def _render(self, p, mode, psi=None, amplitude=1.0):
+    def _render(self, p, mode, beta=None):
         """Snippet of the frame model with this particle at p and the background (other particles).
 
-        With a background, ``"intensity"`` is ``|A exp(i psi) f + B|^2``, ``f`` the particle's
-        field without its piston phase, at the given ``psi`` (rad) and amplitude ``A`` or else at
-        the ones that fit the observed snippet best (:meth:`coupling`); ``A`` is 1 (the
-        modelled brightness) unless ``free_amplitude``, which also fits the particle's share of
-        the fringe-free and own-fringe images.
+        With a background, ``"intensity"`` is ``|beta f + B|^2``, ``f`` the particle's field
+        without its piston phase and ``beta = A exp(i psi)`` the given complex coupling or else
+        the one that fits the observed snippet best (:meth:`coupling`); ``A`` is 1 (the modelled
+        brightness) unless ``free_amplitude``, which also fits the particle's share of the
+        fringe-free and own-fringe images.
         """
         x, y, z, d = p
         self.evals += 1
@@ -315,11 +315,12 @@ class _Problem:
             # each particle's own fringes, no cross-interference between particles (see p_dia)
             img = render(self.system, part, self.shape, mode="intensity", **kw)
             if bg is not None:
-                img = (self._share(img, bg.own, self._phase_target, 2) if free else 1.0) * img + bg.own
+                img = (self._share(img, bg.own, self._power_target, 2) if free else 1.0) * img + bg.own
             return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
             f = render(self.system, part, self.shape, mode="field", **kw) * np.exp(-1j * piston_phase(self.system, x, z))
-            beta = self._fit_coupling(f) if psi is None else amplitude * np.exp(1j * psi)
+            if beta is None:
+                beta = self._fit_coupling(f)
             self.last_coupling = beta
             g = beta * f + bg.field
             img = g.real ** 2 + g.imag ** 2
@@ -328,7 +329,7 @@ class _Problem:
             if bg is not None:
                 if free:
                     power = 2 if mode == "incoherent_intensity" else 1
-                    img = self._share(img, bg.incoherent, self._phase_target if power == 2 else self._obs_target,
+                    img = self._share(img, bg.incoherent, self._power_target if power == 2 else self._modulus_target,
                                       power) * img
                 img = img + bg.incoherent
         if self.st.observable == "modulus" and mode == "intensity":
@@ -368,33 +369,31 @@ class _Problem:
         bg = self.background
         cross = f * np.conj(bg.field)
         own = (f.real ** 2 + f.imag ** 2).ravel()
-        if self.st.free_amplitude:
-            c = self._lstsq(np.stack([own, bg.power.ravel(), 2 * cross.real.ravel(), -2 * cross.imag.ravel()]),
-                            self._phase_target)
-            psi = float(np.arctan2(c[3], c[2])) if (c[2] or c[3]) else 0.0
-            if not c[1] > 0:
-                return np.exp(1j * psi)
-            lo, hi = self.st.amplitude_range
-            amp2 = c[0] / c[1] if c[0] > 0 else (c[2] ** 2 + c[3] ** 2) / c[1] ** 2
-            return float(np.sqrt(np.clip(amp2, lo ** 2, hi ** 2))) * np.exp(1j * psi)
-        c = self._lstsq(np.stack([own + bg.power.ravel(), 2 * cross.real.ravel(), -2 * cross.imag.ravel()]),
-                        self._phase_target)
-        return np.exp(1j * float(np.arctan2(c[2], c[1]))) if (c[1] or c[2]) else 1.0 + 0j
+        re, im = 2 * cross.real.ravel(), -2 * cross.imag.ravel()
+        if not self.st.free_amplitude:
+            _, c, s = self._lstsq(np.stack([own + bg.power.ravel(), re, im]), self._power_target)
+            return np.exp(1j * float(np.arctan2(s, c))) if (c or s) else 1.0 + 0j
+        a2, a0, c, s = self._lstsq(np.stack([own, bg.power.ravel(), re, im]), self._power_target)
+        psi = float(np.arctan2(s, c)) if (c or s) else 0.0
+        if not a0 > 0:
+            return np.exp(1j * psi)
+        lo, hi = self.st.amplitude_range
+        amp2 = a2 / a0 if a2 > 0 else (c * c + s * s) / a0 ** 2
+        return float(np.sqrt(np.clip(amp2, lo ** 2, hi ** 2))) * np.exp(1j * psi)
 
     def coupling(self, p):
-        """Amplitude and phase (rad) of the particle's piston-free field against the background's, at p.
+        """Complex factor ``A exp(i psi)`` of the particle's piston-free field against the background's, at p.
 
         The phase between two particles' fields is ``k n`` times the difference of their optical
         paths, which changes by 2 pi per 0.4 um of z or x: far below what the PI's size and
         position resolve. So it is not taken from (x, z) but fitted, in closed form, as a
         nuisance parameter (:meth:`_fit_coupling`), with the amplitude where it is free.
-        (1, 0) without a background.
+        1 without a background.
         """
         if self.background is None:
-            return 1.0, 0.0
+            return 1.0 + 0j
         self._render(p, "intensity")
-        beta = complex(self.last_coupling)
-        return abs(beta), float(np.angle(beta))
+        return complex(self.last_coupling)
 
     def p_pos(self, p):
         mode = "incoherent_intensity" if self.st.observable == "intensity" else "incoherent_modulus"
@@ -522,6 +521,15 @@ def _recentre(prob, diameters):
     prob.x0 = prob.x_box + shifts[0]
     prob.lower[0] = prob.x_box_bounds[0] + min(shifts)
     prob.upper[0] = prob.x_box_bounds[1] + max(shifts)
+
+
+def _starts_for(prob, p, diameters):
+    """Starts (x, y, z, d) at p for other diameters, each with x at its own particle centre.
+
+    With a brightest-disc box the particle centre moves with d (``_bright_shift``); otherwise
+    only d changes.
+    """
+    return [np.r_[p[0] + _bright_shift(prob, d) - _bright_shift(prob, p[3]), p[1:3], d] for d in diameters]
 
 
 def _fringe_period(system, d):
@@ -785,8 +793,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             if rescreen and st.polish_functional == "residual":
                 found = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
                 _recentre(prob, [p0[3]] + found)
-                others = [np.r_[p0[0] + _bright_shift(prob, d) - _bright_shift(prob, p0[3]), p0[1:3], d]
-                          for d in found]
+                others = _starts_for(prob, p0, found)
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
@@ -815,10 +822,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             # frequency (d / |B_tot(z)|) to stage 1's z, which P_pos cannot improve on
             scale = abs(float(prob.system.b_tot(p1[2])) / float(prob.system.b_tot(p0[2])))
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
-            # another diameter puts the particle centre elsewhere relative to a brightest-disc box
-            others = [np.r_[p1[0] + _bright_shift(prob, d) - _bright_shift(prob, ds[0]), p1[1:3], d]
-                      for d in ds[1:] if abs(d - ds[0]) > 1e-6]
-            final, unc = _refine(prob, st, np.r_[p1[:3], ds[0]], alternatives=others)
+            p2 = np.r_[p1[:3], ds[0]]
+            others = _starts_for(prob, p2, [d for d in ds[1:] if abs(d - ds[0]) > 1e-6])
+            final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]
 

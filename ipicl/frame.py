@@ -84,13 +84,13 @@ class _Background:
     own: np.ndarray
 
 
-def _background(system, shape, window, others, st, phases=None, amplitudes=None):
+def _background(system, shape, window, others, st, coupling=None):
     """Cached images of ``others`` on ``window``; None when no footprint reaches the window.
 
     Each particle's field enters with its piston phase (``fit.piston_phase``) replaced by its
-    entry of ``phases`` (rad; default: the piston itself, i.e. the field as rendered) and scaled
-    by its entry of ``amplitudes`` (default 1). The glare points are computed once and only the
-    emitters whose footprint reaches the window are rendered.
+    entry of ``coupling`` (complex, ``A exp(i psi)``: its fitted amplitude and phase; default:
+    the field as rendered). The glare points are computed once and only the emitters whose
+    footprint reaches the window are rendered.
     """
     em = others.emitters(system)
     col, row, rc, rr = footprints(system, em, shape)
@@ -99,8 +99,10 @@ def _background(system, shape, window, others, st, phases=None, amplitudes=None)
     if not reach.any():
         return None
     amp = em.amplitude[reach]
-    if amplitudes is not None:
-        amp = amp * np.asarray(amplitudes, float)[em.group[reach]]
+    if coupling is not None:
+        coupling = np.asarray(coupling, complex)
+        # the amplitude scales the no-interference image too: put it on the glare points
+        amp = amp * np.abs(coupling)[em.group[reach]]
     em = Emitters(em.x[reach], em.y[reach], em.z[reach], amp, em.group[reach])
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
@@ -110,8 +112,8 @@ def _background(system, shape, window, others, st, phases=None, amplitudes=None)
         f = render(system, Emitters(em.x[sel], em.y[sel], em.z[sel], em.amplitude[sel], em.group[sel]),
                    shape, mode="field", **kw)
         own = own + f.real ** 2 + f.imag ** 2
-        if phases is not None:
-            f = f * np.exp(1j * (phases[g] - piston_phase(system, others.x[g], others.z[g])))
+        if coupling is not None:
+            f = f * np.exp(1j * (np.angle(coupling[g]) - piston_phase(system, others.x[g], others.z[g])))
         field = field + f
     return _Background(field, field.real ** 2 + field.imag ** 2, render(system, em, shape, mode=mode, **kw), own)
 
@@ -183,7 +185,7 @@ def _joint_polish(img, system, boxes, cluster, est, coupling, st, u, budget):
     start = np.clip(start, lower, upper)
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
 
-    beta = np.array([coupling[i] for i in cluster])
+    beta = coupling[cluster]
 
     def fun(v):
         q = v.reshape(-1, 4)
@@ -274,9 +276,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             bg = None
             if others:
                 sel = np.array([est[j] for j in others])
-                c = coupling[others]
                 bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
-                                 np.angle(c), np.abs(c))
+                                 coupling[others])
             return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
 
         # a lone particle's problem does not change from sweep to sweep: one is enough
@@ -297,8 +298,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                     fits[i] = fit
                     est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
                     if fit.status != "failed":
-                        amp, phase = prob.coupling(est[i])
-                        coupling[i] = amp * np.exp(1j * phase)
+                        coupling[i] = prob.coupling(est[i])
         live = [i for i in cluster if est[i] is not None and fits[i].status != "failed"]
         if st.polish and 2 <= len(live) <= joint_max:
             tj = time.perf_counter()
@@ -312,8 +312,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                     prob = problem(i)
                     prob.evals = old.evaluations
                     fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
-                    amp, phase = prob.coupling(est[i])
-                    coupling[i] = amp * np.exp(1j * phase)
+                    coupling[i] = prob.coupling(est[i])
         timings["clusters"].append(time.perf_counter() - tc)
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):

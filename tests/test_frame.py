@@ -26,12 +26,13 @@ def test_cached_background_equals_full_rerender():
     prob = _Problem(img, system, boxes[i], 1.0, st, background=bg, window=window)
     p = np.array([truth.x[0], truth.y[0], truth.z[0], truth.d[0]])
     true_phase = piston_phase(system, truth.x[0], truth.z[0])
-    cached = prob._render(p, "intensity", psi=true_phase)
+    cached = prob._render(p, "intensity", beta=np.exp(1j * true_phase))
     full = ipicl.render(system, truth, shape, window=window, backend="numpy")
     assert np.linalg.norm(cached - full) <= 1e-6 * np.linalg.norm(full)
     # the phase between the particle and the others is fitted to the snippet: on this noise-free
     # frame it is the true one
-    amp, fitted = prob.coupling(p)
+    beta = prob.coupling(p)
+    amp, fitted = abs(beta), np.angle(beta)
     assert abs(amp - 1.0) < 1e-12  # not free by default
     assert abs(np.angle(np.exp(1j * (fitted - true_phase)))) < 0.05
     cached_inc = prob._render(p, "incoherent_intensity")
