@@ -559,8 +559,12 @@ class OpticalSystem:
         >>> float(col), float(row)
         (695.5, 519.5)
         """
+        return self._pixels(x, y, self.b1(z), shape)
+
+    def _pixels(self, x, y, b1, shape=None):
+        """:meth:`to_pixels` from ``B_1(z)`` already at hand (the renderer's hot path)."""
         c0, r0 = self.axis_pixel(shape)
-        scale = self.sensor_sign() * self.sensor_distance / self.pixel_pitch / self.b1(z)
+        scale = self.sensor_sign() * self.sensor_distance / self.pixel_pitch / b1
         col = c0 - scale * np.asarray(x, dtype=np.float64)
         row = r0 - scale * np.asarray(y, dtype=np.float64)
         return col, row

@@ -109,11 +109,7 @@ def footprints(system, emitters, shape=None, footprint=1.25, margin=8.0):
     b1, btx, bty = system._paraxial(emitters.z)
     a = 0.5 * system.aperture_diameter
     extra = margin * system.wavelength * system.sensor_distance / system.aperture_diameter + system.pixel_pitch
-    # system.to_pixels, with B_1 already at hand
-    c0, r0 = system.axis_pixel(shape)
-    scale = system.sensor_sign() * system.sensor_distance / system.pixel_pitch / b1
-    col = c0 - scale * emitters.x
-    row = r0 - scale * emitters.y
+    col, row = system._pixels(emitters.x, emitters.y, b1, shape)
     rc = (footprint * a * np.abs(btx) / b1 + extra) / system.pixel_pitch
     rr = (footprint * a * np.abs(bty) / b1 + extra) / system.pixel_pitch
     return col, row, rc, rr
