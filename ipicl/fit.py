@@ -248,6 +248,27 @@ def piston_phase(system, x, z):
     wave's phase at the particle, ``k n (x sin theta_0 - z cos theta_0)`` (``Particles.emitters``).
     Dividing a particle's field by ``exp(i piston)`` leaves a field that varies on the scale of
     the PI's size and fringes, not of the wavelength.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    x : float or ndarray of shape (N,)
+        Particle centre along the scattering-plane direction (m).
+    z : float or ndarray of shape (N,)
+        Distance from the focal plane (m).
+
+    Returns
+    -------
+    float or ndarray of shape (N,)
+        Phase in [0, 2 pi) (rad).
+
+    Examples
+    --------
+    >>> from ipicl import presets
+    >>> s = presets.bubble_tank()
+    >>> a, b = piston_phase(s, 0.0, 4e-3), piston_phase(s, 0.0, 4e-3 + 0.1e-6)
+    >>> round(float((b - a) % (2 * np.pi)), 2)   # 0.1 um of z: 2 pi / 0.345 um at 99 deg in water
+    1.82
     """
     k_n = 2 * np.pi / system.wavelength * system.n_medium
     th0 = system.scattering_angle
