@@ -38,7 +38,7 @@ import numpy as np
 
 from . import mismatch
 from .render import render
-from .scene import Particles
+from .scene import Particles, illumination_phase
 
 __all__ = ["fit_particle", "ParticleFit", "FitSettings", "LOCAL_ALGORITHMS"]
 
@@ -245,7 +245,7 @@ def piston_phase(system, x, z):
     """Phase (rad, in [0, 2 pi)) common to all glare points of a particle at (x, z), float64.
 
     ``k n z`` (the renderer's path from the particle to the focal plane) plus the illuminating
-    wave's phase at the particle, ``k n (x sin theta_0 - z cos theta_0)`` (``Particles.emitters``).
+    wave's phase at the particle (``scene.illumination_phase``).
     Dividing a particle's field by ``exp(i piston)`` leaves a field that varies on the scale of
     the PI's size and fringes, not of the wavelength.
 
@@ -271,8 +271,7 @@ def piston_phase(system, x, z):
     1.82
     """
     k_n = 2 * np.pi / system.wavelength * system.n_medium
-    th0 = system.scattering_angle
-    return np.mod(k_n * (z + x * np.sin(th0) - z * np.cos(th0)), 2 * np.pi)
+    return np.mod(np.mod(k_n * z, 2 * np.pi) + illumination_phase(system, x, z), 2 * np.pi)
 
 
 class _Problem:

@@ -124,6 +124,26 @@ class Tracers:
         return Emitters(self.x, self.y, self.z, self.amplitude, np.arange(len(self)))
 
 
+def illumination_phase(system, x, z):
+    """Phase (rad, in [0, 2 pi)) of the illuminating wave at (x, z): ``k n (x sin theta_0 - z cos theta_0)``.
+
+    Reduced modulo 2 pi in float64 (the argument is ~1e5 rad).
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    x, z : float or ndarray of shape (N,)
+        Particle centre (m): along the scattering-plane direction, and from the focal plane.
+
+    Returns
+    -------
+    float or ndarray of shape (N,)
+    """
+    k_n = 2 * np.pi / system.wavelength * system.n_medium
+    th0 = system.scattering_angle
+    return np.mod(k_n * (x * np.sin(th0) - z * np.cos(th0)), 2 * np.pi)
+
+
 @dataclass(frozen=True, eq=False)
 class Particles:
     """Spherical bubbles or droplets.
@@ -186,10 +206,7 @@ class Particles:
             return Emitters(empty, empty, empty, empty.astype(np.complex128), empty.astype(np.int64))
         theta = system.scattering_angle_at(self.x, self.z)
         w, amp, valid = emitter_table(system, self.d, theta, orders=orders, threshold=threshold)
-        k_n = 2 * np.pi / system.wavelength * system.n_medium
-        th0 = system.scattering_angle
-        phase = np.mod(k_n * (self.x * np.sin(th0) - self.z * np.cos(th0)), 2 * np.pi)
-        amp = amp * np.exp(1j * phase)[:, None]
+        amp = amp * np.exp(1j * illumination_phase(system, self.x, self.z))[:, None]
         rows, cols = np.nonzero(valid)
         return Emitters(
             x=self.x[rows] - w[rows, cols] * self.d[rows] / 2,
