@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from . import mismatch
+from ._parallel import process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _minimise, _solve,
                   piston_phase, snippet_window)
 from .render import footprints, render
@@ -165,8 +166,8 @@ def _brightness(image, box):
 def _joint_polish(img, system, boxes, cluster, est, coupling, st, u, budget):
     """Refine all particles of a cluster together on the residual of their common window.
 
-    Each particle's field enters with its fitted amplitude and phase (``coupling``: complex) in
-    place of its piston phase, held fixed. Returns the new estimates (rows of x, y, z, d for ``cluster``) or None
+    Each particle's field enters with its fitted amplitude and phase (``coupling``: a complex
+    number per particle index) in place of its piston phase, held fixed. Returns the new estimates (rows of x, y, z, d for ``cluster``) or None
     when the joint fit does not lower the residual.
     """
     probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
@@ -185,7 +186,7 @@ def _joint_polish(img, system, boxes, cluster, est, coupling, st, u, budget):
     start = np.clip(start, lower, upper)
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
 
-    beta = coupling[cluster]
+    beta = [coupling[i] for i in cluster]
 
     def fun(v):
         q = v.reshape(-1, 4)
@@ -201,8 +202,79 @@ def _joint_polish(img, system, boxes, cluster, est, coupling, st, u, budget):
     return v.reshape(-1, 4) if f < f0 else None
 
 
+def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
+    """The sweeps and the joint polish of one overlap cluster.
+
+    Returns ``{i: (fit, estimate, coupling)}`` for the particles of ``cluster`` (estimate None
+    where the particle could not be set up) and the cluster's wall time.
+    """
+    tc = time.perf_counter()
+    fits, est = {}, {}
+    # amplitude and phase of each particle's field in place of its piston (fit.piston_phase):
+    # fitted, not computed
+    coupling = dict.fromkeys(cluster, 1.0 + 0j)
+    order = sorted(cluster, key=lambda i: -_brightness(img, boxes[i]))
+
+    def problem(i):
+        others = [j for j in cluster if j != i and est.get(j) is not None]
+        window = snippet_window(img.shape, boxes[i], u)
+        bg = None
+        if others:
+            sel = np.array([est[j] for j in others])
+            bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
+                             [coupling[j] for j in others])
+        return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+
+    # a lone particle's problem does not change from sweep to sweep: one is enough
+    for sweep in range(int(sweeps) if len(cluster) > 1 else 1):
+        for i in order:
+            ti = time.perf_counter()
+            try:
+                prob = problem(i)
+            except ValueError as exc:
+                fits[i] = ParticleFit(np.nan, np.nan, np.nan, np.nan, "failed", dict.fromkeys("xyzd", np.nan),
+                                      {}, 0, time.perf_counter() - ti, {}, f"ValueError: {exc}")
+                continue
+            start = est.get(i) if sweep > 0 else None
+            # later sweeps refine from the previous estimate; the second also screens the
+            # global diameter search's basins under the now complete background
+            fit = _solve(prob, st, ti, start=start, refine_only=start is not None, rescreen=sweep == 1)
+            if fit.status != "failed" or fits.get(i) is None:
+                fits[i] = fit
+                est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
+                if fit.status != "failed":
+                    coupling[i] = prob.coupling(est[i])
+    live = [i for i in cluster if est.get(i) is not None and fits[i].status != "failed"]
+    if st.polish and 2 <= len(live) <= joint_max:
+        tj = time.perf_counter()
+        joint = _joint_polish(img, system, boxes, live, est, coupling, st, u, min(60 * len(live), 600))
+        if joint is not None:
+            for i, q in zip(live, joint):
+                est[i] = q
+            for i in live:
+                # mismatches and status at the joint result, each with the others in place
+                old = fits[i]
+                prob = problem(i)
+                prob.evals = old.evaluations
+                fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
+                coupling[i] = prob.coupling(est[i])
+    return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
+
+
+_WORKER = {}
+
+
+def _init_worker(img, system, boxes, settings, u, sweeps, joint_max):
+    _WORKER.update(args=(img, system, boxes), st=FitSettings(**settings), rest=(u, sweeps, joint_max))
+
+
+def _cluster_task(cluster):
+    w = _WORKER
+    return _fit_cluster(*w["args"], cluster, w["st"], *w["rest"])
+
+
 def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=True, margin_px=None,
-              joint_max=8, **settings):
+              joint_max=8, workers=1, **settings):
     """Fit every particle of a frame, overlapping particles together.
 
     Parameters
@@ -227,6 +299,12 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     joint_max : int
         Clusters of 2 to ``joint_max`` particles get a final joint polish of all their
         parameters (0: none). The cost grows with the square of the cluster size.
+    workers : int
+        Local processes the overlap clusters are shared out to (1: this process). Clusters are
+        independent, so the result is the same; each worker is a fresh single-threaded process
+        (about half a second to start) that opens its own OpenCL context. For a batch of frames,
+        running frames in parallel (``ipicl fit``, :func:`ipicl.fit_frames`) keeps more cores busy;
+        this is for the wall time of one frame.
     **settings
         Fields of :class:`ipicl.fit.FitSettings`.
 
@@ -258,62 +336,29 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
     if int(joint_max) != joint_max or joint_max < 0:
         raise ValueError(f"joint_max must be an integer >= 0, got {joint_max!r}")
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if workers > 1 and st.queue is not None:
+        raise ValueError("workers > 1 needs queue=None: an OpenCL queue cannot be sent to other processes "
+                         "(each worker opens its own, see PYOPENCL_CTX)")
     u = float(box_uncertainty_px)
     margin = u + 4.0 if margin_px is None else float(margin_px)
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
+    workers = min(int(workers), len(clusters))
+    if workers == 1:
+        solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max) for c in clusters]
+    else:
+        # largest clusters first, so that no big one starts last while the other workers idle
+        by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
+        with process_pool(workers, _init_worker, (img, system, boxes, settings, u, sweeps, joint_max)) as pool:
+            futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
+            solved = [futures[k].result() for k in range(len(clusters))]
     fits = [None] * len(boxes)
-    est = [None] * len(boxes)
-    # amplitude and phase of each particle's field in place of its piston (fit.piston_phase):
-    # fitted, not computed
     coupling = np.ones(len(boxes), complex)
-    timings = {"clusters": []}
-    for cluster in clusters:
-        tc = time.perf_counter()
-        order = sorted(cluster, key=lambda i: -_brightness(img, boxes[i]))
-        def problem(i):
-            others = [j for j in cluster if j != i and est[j] is not None]
-            window = snippet_window(img.shape, boxes[i], u)
-            bg = None
-            if others:
-                sel = np.array([est[j] for j in others])
-                bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
-                                 coupling[others])
-            return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
-
-        # a lone particle's problem does not change from sweep to sweep: one is enough
-        for sweep in range(int(sweeps) if len(cluster) > 1 else 1):
-            for i in order:
-                ti = time.perf_counter()
-                try:
-                    prob = problem(i)
-                except ValueError as exc:
-                    fits[i] = ParticleFit(np.nan, np.nan, np.nan, np.nan, "failed", dict.fromkeys("xyzd", np.nan),
-                                          {}, 0, time.perf_counter() - ti, {}, f"ValueError: {exc}")
-                    continue
-                start = None if sweep == 0 or est[i] is None else est[i]
-                # later sweeps refine from the previous estimate; the second also screens the
-                # global diameter search's basins under the now complete background
-                fit = _solve(prob, st, ti, start=start, refine_only=start is not None, rescreen=sweep == 1)
-                if fit.status != "failed" or fits[i] is None:
-                    fits[i] = fit
-                    est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
-                    if fit.status != "failed":
-                        coupling[i] = prob.coupling(est[i])
-        live = [i for i in cluster if est[i] is not None and fits[i].status != "failed"]
-        if st.polish and 2 <= len(live) <= joint_max:
-            tj = time.perf_counter()
-            joint = _joint_polish(img, system, boxes, live, est, coupling, st, u, min(60 * len(live), 600))
-            if joint is not None:
-                for i, q in zip(live, joint):
-                    est[i] = q
-                for i in live:
-                    # mismatches and status at the joint result, each with the others in place
-                    old = fits[i]
-                    prob = problem(i)
-                    prob.evals = old.evaluations
-                    fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
-                    coupling[i] = prob.coupling(est[i])
-        timings["clusters"].append(time.perf_counter() - tc)
+    for per_particle, _ in solved:
+        for i, (fit, _, beta) in per_particle.items():
+            fits[i], coupling[i] = fit, beta
+    timings = {"clusters": [seconds for _, seconds in solved]}
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):
         if not np.all(np.isfinite(xyzd[i])):

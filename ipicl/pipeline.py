@@ -21,15 +21,13 @@ Dask workers must be able to read the frame (and box) files by the paths given (
 system); the outputs are written by the calling process only.
 """
 
-from concurrent.futures import ProcessPoolExecutor, as_completed
-import contextlib
+from concurrent.futures import as_completed
 import csv
 import dataclasses
 import datetime
 import hashlib
 import inspect
 import json
-import multiprocessing
 import os
 import platform
 import sys
@@ -38,6 +36,8 @@ import traceback
 from pathlib import Path
 
 import numpy as np
+
+from ._parallel import process_pool
 
 __all__ = ["fit_frames", "run_frames", "BatchRun", "COLUMNS", "fit_one_frame"]
 
@@ -431,34 +431,12 @@ def _finished(out, key, fingerprint):
     return _read_rows(csv_path), rec
 
 
-@contextlib.contextmanager
-def _single_threaded_children():
-    """Children started inside see one BLAS/OpenMP thread: N processes, not N x cores threads."""
-    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
-    saved = {n: os.environ.get(n) for n in names}
-    os.environ.update({n: "1" for n in names})
-    try:
-        yield
-    finally:
-        for n, v in saved.items():
-            if v is None:
-                os.environ.pop(n, None)
-            else:
-                os.environ[n] = v
-
-
 def _results_local(tasks, workers):
     """Yield results as they finish, from ``workers`` spawned processes."""
-    # spawn, not fork: an OpenCL context (and PoCL's threads) do not survive a fork
-    ctx = multiprocessing.get_context("spawn")
-    with _single_threaded_children():
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-        try:
-            futures = {pool.submit(fit_one_frame, t): t for t in tasks}
-            for fut in as_completed(futures):
-                yield _result_or_failure(fut, futures[fut])
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+    with process_pool(workers) as pool:
+        futures = {pool.submit(fit_one_frame, t): t for t in tasks}
+        for fut in as_completed(futures):
+            yield _result_or_failure(fut, futures[fut])
 
 
 def _results_dask(tasks, scheduler):

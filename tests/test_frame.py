@@ -71,6 +71,33 @@ def test_cluster_splitting_is_exact():
         assert np.array_equal(getattr(split.particles, name), getattr(joint.particles, name))
 
 
+def test_clusters_in_worker_processes_give_the_same_answer():
+    system = presets.bubble_tank()
+    shape = (160, 420)
+    z = np.array([3e-3, 3.2e-3, 3.5e-3])
+    x, y = system.from_pixels(np.array([60.0, 85.0, 350.0]), np.array([80.0, 84.0, 78.0]), z, shape)
+    truth = ipicl.Particles(x, y, z, np.array([60e-6, 90e-6, 120e-6]))
+    img = ipicl.render(system, truth, shape, backend="numpy")
+    boxes = true_boxes(system, truth, shape, np.random.default_rng(3), err=0.8)
+    kw = dict(polish=False, ensemble=0, sweeps=2, backend="numpy")
+    here = ipicl.fit_frame(img, system, boxes, **kw)
+    pooled = ipicl.fit_frame(img, system, boxes, workers=2, **kw)
+    assert pooled.clusters == here.clusters == [[0, 1], [2]]
+    for name in "xyzd":
+        assert np.array_equal(getattr(pooled.particles, name), getattr(here.particles, name))
+    assert pooled.status == here.status
+    assert np.array_equal(pooled.amplitude, here.amplitude)
+    assert len(pooled.timings["clusters"]) == 2
+
+
+@pytest.mark.parametrize("workers", [0, 1.5, True, "2"])
+def test_bad_workers(workers):
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    with pytest.raises((ValueError, TypeError), match="workers"):
+        ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], workers=workers)
+
+
 def test_five_particle_overlapping_frame():
     system = presets.bubble_tank()
     shape = (220, 260)
