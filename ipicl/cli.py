@@ -4,6 +4,7 @@ Run ``ipicl --help`` or ``ipicl SUBCOMMAND --help``.
 """
 
 import argparse
+import os
 import sys
 import time
 from importlib import resources
@@ -142,9 +143,10 @@ def _demo_fit(args):
         found = list(range(len(truth)))
         print(f"boxes: the TRUE boxes with uniform +-1 px errors ({'--true-boxes' if args.true_boxes else 'nothing detected'})")
     sweeps = 1 if args.fast else 2
-    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, **settings)
-    print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s ({res.seconds / len(boxes):.1f} s per particle; "
-          f"sweeps={sweeps}, polish={settings['polish']}, {len(res.clusters)} overlap clusters)")
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, workers=workers, **settings)
+    print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s (sweeps={sweeps}, polish={settings['polish']}, "
+          f"{len(res.clusters)} overlap clusters on {min(workers, len(res.clusters))} processes)")
     print(f"{'id':>3} {'d true':>8} {'d fit':>8} {'err':>7}   {'z true':>7} {'z fit':>7} {'err':>7}  status")
     print(f"{'':>3} {'(um)':>8} {'(um)':>8} {'(um)':>7}   {'(mm)':>7} {'(mm)':>7} {'(um)':>7}")
     p = res.particles
@@ -383,7 +385,9 @@ def cmd_fit(args):
     if not args.quiet:
         ex = run.info["execution"]
         where = f"Dask scheduler {ex['scheduler']}" if ex["mode"] == "dask" else \
-            (f"{ex['workers']} local processes" if ex["mode"] == "processes" else "this process")
+            (f"{ex['workers']} local processes" if ex["mode"] == "processes" else
+             f"this process, its clusters shared out to {ex['cluster_workers']} processes"
+             if ex.get("cluster_workers", 1) > 1 else "this process")
         per = tot["seconds_per_frame_mean"]
         print(f"frames: {tot['done']} fitted, {tot['skipped']} skipped (finished earlier), {tot['failed']} failed, "
               f"of {tot['frames']}; {run.seconds:.1f} s on {where}"
@@ -498,6 +502,8 @@ examples:
     p.add_argument("--fast", action="store_true", help="fit without polish, one sweep")
     p.add_argument("--true-boxes", action="store_true",
                    help="fit from the true boxes with +-1 px errors instead of the detector's")
+    p.add_argument("--workers", type=int, metavar="N", default=None,
+                   help="local processes the frame's overlap clusters are shared out to (default: CPU count)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("system", help="optical system files", description="Inspect optical system files.",

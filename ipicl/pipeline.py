@@ -182,7 +182,9 @@ def fit_one_frame(task):
         Made by :func:`run_frames`: ``path``, ``key``, ``system``, ``boxes`` (None: detect; a
         file path; or a list of Box), ``detection`` (keyword arguments of
         :func:`ipicl.detect.detect`), ``box_uncertainty_px``, ``sweeps``, ``settings`` (fields of
-        :class:`ipicl.fit.FitSettings`), ``device``, ``pictures`` (bool), ``max_side``.
+        :class:`ipicl.fit.FitSettings`), ``device``, ``pictures`` (bool), ``max_side``, and
+        optionally ``cluster_workers`` (processes for the frame's overlap clusters, numpy backend
+        only: ``fit_frame(workers=...)``).
 
     Returns
     -------
@@ -231,8 +233,10 @@ def fit_one_frame(task):
         if spec is None:
             # the detector finds the brightest glare point's disc, not the particle centre's image
             settings.setdefault("box_reference", "brightest")
+        # an OpenCL queue stays in this process; the numpy path can share clusters out
+        workers = task.get("cluster_workers", 1) if queue is None else 1
         res = fit_frame(image, system, boxes, box_uncertainty_px=task["box_uncertainty_px"],
-                        sweeps=task["sweeps"], **settings)
+                        sweeps=task["sweeps"], workers=workers, **settings)
         out["rows"] = _rows(task["key"], system, image.shape, boxes, res)
         t3 = time.perf_counter()
         out["seconds"]["fit"] = t3 - t2
@@ -505,7 +509,8 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         raise ValueError(f"system must be an OpticalSystem, got {type(system).__name__}")
     if resume and out is None:
         raise ValueError("resume needs out (the folder of the run to resume)")
-    n_local = min(int(workers) if workers is not None else (os.cpu_count() or 1), len(paths))
+    requested = int(workers) if workers is not None else (os.cpu_count() or 1)
+    n_local = min(requested, len(paths))
     serial = scheduler is None and n_local <= 1
     settings_record = _check_settings(settings, serial)
     detection = _check_detection(detection or {})
@@ -535,6 +540,9 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     if scheduler is not None:
         mode, results = "dask", _results_dask(tasks, scheduler)
     elif serial or len(tasks) <= 1:
+        if len(tasks) == 1 and requested > 1:
+            # one frame to fit and idle cores: they share out its overlap clusters
+            tasks[0]["cluster_workers"] = requested
         mode, results = "serial", (fit_one_frame(t) for t in tasks)
     else:
         mode, results = "processes", _results_local(tasks, min(n_local, len(tasks)))
@@ -546,6 +554,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
                      "boxes": "detected" if boxes is None else (str(boxes) if isinstance(boxes, (str, Path))
                                                                 else "given per frame")},
         "execution": {"mode": mode, "workers": None if scheduler is not None else n_local,
+                      "cluster_workers": tasks[0].get("cluster_workers", 1) if mode == "serial" and tasks else 1,
                       "scheduler": None if scheduler is None else str(getattr(scheduler, "scheduler", scheduler)),
                       "host": platform.node(), "pid": os.getpid(), "argv0": sys.argv[0] if sys.argv else None},
     }
@@ -621,6 +630,8 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         :class:`ipicl.Box` or a box file.
     workers : int, optional
         Local processes (default: the CPU count, at most one per frame; 1 runs in this process).
+        With a single frame to fit (numpy backend), they share out its overlap clusters instead
+        (:func:`ipicl.fit_frame` ``workers``).
     scheduler : str or distributed.Client, optional
         Dask scheduler address (``"tcp://host:port"``) or client: run the frames on that cluster
         instead of local processes.
