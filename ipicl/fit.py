@@ -180,7 +180,9 @@ class ParticleFit:
         Fitted centre (m) and diameter (m).
     status : str
         ``"ok"``; ``"at_bound"`` (a parameter ended on its bound: the box uncertainty may be too
-        small); ``"poor_fit"`` (SSIM below 0.3: wrong model or not a particle); ``"failed"``
+        small); ``"low_signal"`` (the particle explains the snippet at less than
+        :data:`LOW_SIGNIFICANCE` noise sigma: the frame barely shows it, its parameters are not
+        to be trusted); ``"poor_fit"`` (SSIM below 0.05: wrong model or not a particle); ``"failed"``
         (the optimiser or the model failed; parameters are the initial guess).
     uncertainty : dict
         Standard deviation of x, y, z, d (m): from the likelihood (residual polish: curvature at
@@ -188,8 +190,9 @@ class ParticleFit:
         when ``ensemble=0``).
     mismatch : dict
         Final ``position`` (P_pos, no interference), ``diameter`` (P_dia), ``coherent`` (P_pos of
-        the image with interference), ``total`` (P_pos + P_dia) and ``residual`` (1 - R^2 of the
-        image with interference).
+        the image with interference), ``total`` (P_pos + P_dia), ``residual`` (1 - R^2 of the
+        image with interference) and ``significance`` (noise sigma by which the particle stands out
+        of its snippet, :func:`significance`).
     evaluations : int
         Forward-model evaluations.
     seconds : float
@@ -432,6 +435,13 @@ class _Problem:
     def p_residual(self, p):
         """Least-squares residual of the image with interference (``mismatch.residual_mismatch``)."""
         return mismatch.residual_mismatch(self._render(p, "intensity"), self.obs)
+
+    def p_residual_others(self):
+        """``residual_mismatch`` of the model without this particle: the others only (1 without them)."""
+        if self.background is None:
+            return 1.0
+        img = self.background.power
+        return mismatch.residual_mismatch(np.sqrt(img) if self.st.observable == "modulus" else img, self.obs)
 
     def p_coherent(self, p):
         """P_pos of the image with interference plus P_dia, from one render."""
@@ -908,6 +918,44 @@ def _refine(prob, st, final, alternatives=()):
     return final, unc
 
 
+#: Below this significance (noise sigma) a fitted particle gets the status ``"low_signal"``: the
+#: usual 5 sigma of a detection.
+LOW_SIGNIFICANCE = 5.0
+
+
+def significance(f_without, f_with, n_pixels):
+    """How many noise sigma a particle's image stands out of a snippet: sqrt of its chi-square gain.
+
+    With white pixel noise, ``residual_mismatch`` is the residual sum of squares over a fixed
+    total; the noise variance is estimated from the fit with the particle (``n - 6`` degrees of
+    freedom: 4 parameters, gain and offset), so the chi-square gain of adding the particle is
+    ``(f_without - f_with) / f_with * (n - 6)``.
+
+    Parameters
+    ----------
+    f_without, f_with : float
+        ``residual_mismatch`` of the model without and with the particle, in [0, 1].
+    n_pixels : int
+        Pixels of the snippet.
+
+    Returns
+    -------
+    float
+        Significance (noise sigma), >= 0; inf for a noise-free exact fit.
+
+    Examples
+    --------
+    >>> round(significance(1.0, 0.5, 106), 1)   # halving the residual of 100 + 6 pixels: 10 sigma
+    10.0
+    """
+    gain = max(float(f_without) - float(f_with), 0.0)
+    if gain == 0.0:
+        return 0.0
+    if f_with <= 0:
+        return float("inf")
+    return float(np.sqrt(gain / float(f_with) * max(int(n_pixels) - 6, 1)))
+
+
 def _finish(prob, st, t0, initial, final, unc):
     try:
         p_pos = prob.p_pos(final)
@@ -916,11 +964,16 @@ def _finish(prob, st, t0, initial, final, unc):
         p_res = prob.p_residual(final)
     except Exception as exc:
         return _failed(prob, st, t0, initial, exc)
+    sig = significance(prob.p_residual_others(), p_res, prob.obs.size)
     status, message = "ok", ""
     span = prob.upper - prob.lower
     on_bound = (np.abs(final - prob.lower) < 1e-3 * span) | (np.abs(final - prob.upper) < 1e-3 * span)
     poor = -p_coh < 0.05
-    if on_bound.any():
+    if sig < LOW_SIGNIFICANCE:
+        # the snippet barely shows the particle: any bound or poor fit follows from that
+        status, message = "low_signal", (f"the particle explains the snippet at {sig:.1f} noise sigma "
+                                         f"(< {LOW_SIGNIFICANCE:g})")
+    elif on_bound.any():
         # the bound is the likelier cause of a poor fit too: report it first
         names = [n for n, b in zip("xyzd", on_bound) if b]
         status, message = "at_bound", f"{', '.join(names)} on the bound of the search interval"
@@ -929,5 +982,6 @@ def _finish(prob, st, t0, initial, final, unc):
     elif poor:
         status, message = "poor_fit", f"SSIM of the fitted image {-p_coh:.2f} < 0.05"
     return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
-                       dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia, residual=p_res), prob.evals,
+                       dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia, residual=p_res,
+                            significance=sig), prob.evals,
                        time.perf_counter() - t0, initial, message)

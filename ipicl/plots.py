@@ -15,6 +15,7 @@ __all__ = ["STATUS_COLOURS", "overlay", "residual_panels", "model_image", "pi_ci
 STATUS_COLOURS = {
     "ok": (60, 220, 60),
     "at_bound": (255, 200, 0),
+    "low_signal": (255, 130, 0),
     "poor_fit": (255, 80, 255),
     "failed": (255, 40, 40),
 }

@@ -130,3 +130,28 @@ def test_brightest_box_alternative_diameter_moves_the_centre():
     # the right basin (the alias is 180 um off); within it noise of variance 0.01 leaves ~1 um
     assert abs(fit.d - truth.d[1]) < 3e-6
     assert abs(fit.x - truth.x[1]) < system.object_pixel_size
+
+
+def test_a_particle_the_frame_does_not_show_is_low_signal():
+    system = presets.bubble_tank()
+    shape = (200, 200)
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.1, 0.1, shape)
+    d_px = system.d_pi(4e-3) / system.pixel_pitch
+    box = ipicl.Box(100, 100, d_px)
+    empty = ipicl.fit_particle(noise, system, box)
+    assert empty.status == "low_signal" and empty.mismatch["significance"] < ipicl.fit.LOW_SIGNIFICANCE
+    assert "sigma" in empty.message
+    x, y = system.from_pixels(100, 100, 4e-3, shape)
+    clean = ipicl.render(system, ipicl.Particles(x, y, 4e-3, 120e-6), shape, backend="numpy")
+    seen = ipicl.fit_particle(noise + 0.3 * clean / clean.max(), system, box)
+    assert seen.status != "low_signal" and seen.mismatch["significance"] > 20
+
+
+def test_significance_of_a_chi_square_gain():
+    from ipicl.fit import significance
+
+    assert significance(0.5, 0.5, 1000) == 0.0
+    assert significance(0.4, 0.5, 1000) == 0.0  # a worse fit with the particle gains nothing
+    assert np.isclose(significance(1.0, 0.25, 406), np.sqrt(3 * 400))
+    assert significance(1.0, 0.0, 100) == np.inf

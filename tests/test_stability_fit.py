@@ -10,7 +10,7 @@ import pytest
 import ipicl
 from ipicl import presets
 
-STATUSES = {"ok", "at_bound", "poor_fit", "failed"}
+STATUSES = {"ok", "at_bound", "low_signal", "poor_fit", "failed"}
 FAST = dict(polish=False, ensemble=0)
 
 
