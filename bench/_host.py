@@ -13,3 +13,10 @@ def cpu_name():
     except OSError:
         pass
     return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def command(script, argv):
+    """The shell command that re-runs ``script`` with ``argv``, quoted as a shell would need it."""
+    import shlex
+
+    return shlex.join(["python", f"bench/{script}", *argv])

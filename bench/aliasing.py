@@ -21,6 +21,8 @@ from ipicl import presets
 from ipicl.sweeps import aliasing_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import _host  # noqa: E402
 
 
 def main():
@@ -41,7 +43,7 @@ def main():
         "# Aliasing sweeps (paper fig. 12), bubble preset",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/aliasing.py {' '.join(sys.argv[1:])}`".rstrip(),
+        f"- command: `{_host.command('aliasing.py', sys.argv[1:])}`",
         f"- host: {platform.processor() or platform.machine()}; numpy float64 forward model; {elapsed:.0f} s",
         "- noise-free PIs, box at the ground truth (FFT+BB gets the exact z; InvP bounds +-0.25 px)",
         "",

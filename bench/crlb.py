@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
+import _host  # noqa: E402
 from table1 import PAPER  # noqa: E402
 
 # central-difference steps (m) of x, y, z, d: far below the fringe period (0.36 um in d) and the
@@ -91,7 +92,7 @@ def main():
         "# Cramer-Rao bound of the table 1 protocol (bubble preset)",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `{' '.join(['python bench/crlb.py'] + sys.argv[1:])}`",
+        f"- command: `{_host.command('crlb.py', sys.argv[1:])}`",
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; forward model: numpy float64",
         f"- {args.n} particles of `bench/table1.py` (seeds {seeds[0]}-{seeds[-1]}), white Gaussian noise of the "
         "given variance on the image normalised to max 1",

@@ -24,6 +24,8 @@ import ipicl
 from ipicl import presets
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import _host  # noqa: E402
 SNRS = (60, 30, 15, 8, 5, 3.5, 2.6)
 CASES = ((3.0e-3, 60e-6), (5.0e-3, 150e-6), (6.5e-3, 250e-6), (4.0e-3, 100e-6), (7.5e-3, 40e-6))
 
@@ -66,7 +68,7 @@ def main():
         "# Noise robustness (paper fig. 16 protocol), bubble preset",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/noise.py {' '.join(sys.argv[1:])}`".rstrip(),
+        f"- command: `{_host.command('noise.py', sys.argv[1:])}`",
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; {elapsed / 60:.1f} min",
         f"- {args.particles} bubbles x {args.repeats} noise draws per SNR; reference: the noise-free fit from the same +-1 px box",
         "",

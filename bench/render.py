@@ -24,6 +24,8 @@ from ipicl import _cl, presets
 from ipicl.render import footprints
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import _host  # noqa: E402
 
 
 def scene(system, shape, n_emitters, rng, pairs=False):
@@ -110,7 +112,7 @@ def main(argv=None):
         "# Render benchmark",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/render.py {' '.join(argv if argv is not None else sys.argv[1:])}`".rstrip(),
+        f"- command: `{_host.command('render.py', argv if argv is not None else sys.argv[1:])}`",
         f"- OpenCL device: {dev.name.strip()} ({dev.platform.name.strip()} {dev.platform.version.strip()}), "
         f"{dev.max_compute_units} compute units",
         f"- host: {platform.processor() or platform.machine()}, Python {platform.python_version()}, numpy {np.__version__}",

@@ -26,7 +26,6 @@ import json
 import multiprocessing
 import os
 import resource
-import shlex
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -39,6 +38,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import table2  # noqa: E402
+import _host  # noqa: E402
 from _host import cpu_name  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -185,7 +185,7 @@ def main():
         "# Dense frames: run time and memory against particle count and source density (bubble preset)",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/scaling.py {shlex.join(sys.argv[1:])}`".rstrip(),
+        f"- command: `{_host.command('scaling.py', sys.argv[1:])}`",
         f"- host: {cpu_name()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread, one fresh process per "
         f"frame; total {elapsed / 60:.1f} min",
         f"- fit_frame settings: `{json.dumps(args.settings)}`; boxes: ground truth +-1 px (uniform), "

@@ -26,6 +26,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import _host  # noqa: E402
 PAPER = {  # paper table 1: median errors (um) and outliers
     "FFT+BB (+-1 px)": None,
     "InvP (+-1 px)": (2.43, 0.38, 3.13, 0.16),
@@ -114,7 +116,7 @@ def write_table(rows, args, elapsed, path):
         "# Table 1 protocol: single particle images (bubble preset)",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/table1.py {' '.join(sys.argv[1:])}`".rstrip(),
+        f"- command: `{_host.command('table1.py', sys.argv[1:])}`",
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} worker "
         f"process(es), one thread each; forward model: numpy float64 reference path",
         f"- {args.n} particles, x, y in [-1, 1] mm, z in [1, 8] mm, d in [20, 300] um; noise: normalised "

@@ -23,7 +23,6 @@ import datetime
 import json
 import os
 import platform
-import shlex
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -35,6 +34,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import _host  # noqa: E402
 PAPER = {"FFT+BB (+-1 px)": "(6.45, 6.45), 81.4, 34.4, 25 outliers",
          "InvP (+-1 px)": "(1.68, 1.77), 3.15, 0.72, 5 outliers",
          "InvP (+-5 px)": "(10.5, 14.4), 61.8, 2.81, 10 outliers"}
@@ -136,8 +137,8 @@ def main():
         "# Table 2 protocol: dense frames (bubble preset)",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        # shlex: the recorded command must re-run as is, JSON settings included
-        f"- command: `python bench/table2.py {shlex.join(sys.argv[1:])}`".rstrip(),
+        # quoted: the recorded command must re-run as is, JSON settings included
+        f"- command: `{_host.command('table2.py', sys.argv[1:])}`",
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
         f"total {elapsed / 60:.1f} min",
         f"- {args.frames} frames x {args.particles} particles, {shape[1]} x {shape[0]} px, source density "
@@ -162,6 +163,16 @@ def main():
     for label in labels[1:]:
         f = meds[labels[0]] / meds[label]
         lines.append(f"| {label} | {f[0]:.1f} | {f[1]:.1f} | {f[2]:.1f} | {f[3]:.1f} |")
+    lines += ["", "By reported status (a particle's status is all a user sees of its reliability):", "",
+              "| method | status | n | d outliers | median d (um) | median z (um) |", "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for label in labels[1:]:
+        est = np.concatenate([f[label][0] for f in frames])
+        err = np.abs(est - truth) * 1e6
+        status = np.array([s for f in frames for s in f["status"][label]])
+        for name in sorted(set(status)):
+            sel = status == name
+            lines.append(f"| {label} | {name} | {sel.sum()} | {int(np.sum(~(err[sel, 3] <= 10)))} | "
+                         f"{np.nanmedian(err[sel, 3]):.3f} | {np.nanmedian(err[sel, 2]):.2f} |")
     lines += ["", "Median |d error| (um) against cumulative IoA (fig. 18):", "", "| IoA | n | FFT+BB | InvP +-1 px |", "| --- | ---: | ---: | ---: |"]
     fft_d = np.abs(np.concatenate([f[labels[0]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
     inv_d = np.abs(np.concatenate([f[labels[1]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6

@@ -18,6 +18,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _host  # noqa: E402
 import table1  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,7 +73,7 @@ def main():
         "# Fit settings: run time against error",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- command: `python bench/tradeoff.py {' '.join(sys.argv[1:])}`".rstrip(),
+        f"- command: `{_host.command('tradeoff.py', sys.argv[1:])}`",
         f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread",
         f"- table 1 protocol, {args.n} bubbles, +-1 px boxes, noise variance {args.noise_var}; same particles and boxes for every row",
         "",
