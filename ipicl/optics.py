@@ -283,9 +283,10 @@ class OpticalSystem:
 
     def _check_z(self, z):
         z = np.asarray(z, dtype=np.float64)
-        if not np.all(np.isfinite(z)):
-            raise ValueError("z must be finite (metres from the focal plane)")
-        if np.any(z <= -self.focal_depth):
+        # one pass on the hot path (NaN fails the comparisons); the message is picked on failure
+        if not ((z > -self.focal_depth) & (z < np.inf)).all():
+            if not np.all(np.isfinite(z)):
+                raise ValueError("z must be finite (metres from the focal plane)")
             raise ValueError(
                 f"z must be > -focal_depth = {-self.focal_depth!r} m (the particle must be in its medium)")
         return z
@@ -515,6 +516,9 @@ class OpticalSystem:
     def _frame_shape(self, shape):
         if shape is None:
             return self.sensor_shape
+        if type(shape) is tuple and len(shape) == 2 and all(type(v) is int and v > 0 for v in shape):
+            # the form this returns (the renderer passes it back in): nothing to convert
+            return shape
         if np.ndim(shape) != 1:
             raise ValueError(f"shape must be two positive integers (rows, cols), got {shape!r}")
         shape = tuple(shape)

@@ -37,7 +37,8 @@ def angles(theta, name="theta"):
         raise ValueError(f"{name} must be real angles in radians, in [0, pi]") from None
     if values.ndim != 1:
         raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {values.shape}")
-    if not np.all(np.isfinite(values)) or np.any(values < 0.0) or np.any(values > np.pi):
+    # one pass: NaN fails both comparisons, +-inf one of them
+    if not ((values >= 0.0) & (values <= np.pi)).all():
         raise ValueError(f"{name} must be finite and in [0, pi] radians")
     return values
 
@@ -50,13 +51,17 @@ def diameters(d, name="d"):
         raise ValueError(f"{name} must be real diameters in metres, > 0") from None
     if values.ndim != 1:
         raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {values.shape}")
-    if not np.all(np.isfinite(values)) or np.any(values <= 0.0):
+    if not ((values > 0.0) & (values < np.inf)).all():
         raise ValueError(f"{name} must be finite and > 0 metres")
     return values
 
 
 def orders(p, name="orders"):
     """Return the Debye/ray orders as a sorted tuple of distinct ints >= 0."""
+    if type(p) is tuple and p and all(type(v) is int for v in p) and p[0] >= 0 and all(
+            a < b for a, b in zip(p, p[1:])):
+        # already in the returned form (every internal caller passes one): skip the set and sort
+        return p
     try:
         values = tuple(sorted({int(v) for v in np.atleast_1d(p)}))
     except (TypeError, ValueError):
