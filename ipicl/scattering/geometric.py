@@ -240,13 +240,25 @@ def trace_rays(m, theta, orders=(0, 1, 2)):
     >>> np.round(rays.w[rays.exists[:, 0], 0], 4).tolist()     # numerics.md C.2: +0.8660, -0.9742
     [0.866, -0.9742]
     """
-    m = _validate.relative_index(m)
-    theta = _validate.angles(theta)
-    orders = _validate.orders(orders)
+    return _traced(_validate.relative_index(m), _validate.angles(theta), _validate.orders(orders))
+
+
+def _traced(m, theta, orders):
+    """:func:`trace_rays` of validated arguments: m a float, theta 1-D float64, orders a sorted tuple."""
     if theta.size <= 8:
         # an optimiser revisits the same angles (x fixed while z and d move): memoise small calls
-        return _trace_rays_memo(m, tuple(orders), theta.tobytes())
+        return _trace_rays_memo(m, orders, theta.tobytes())
     return _trace_rays(m, theta, orders)
+
+
+@lru_cache(maxsize=64)
+def _family_columns(m, orders):
+    """(p, k, q, s) of the families of ``_families(m, orders)`` as int columns (F, 1), read-only."""
+    fams = _families(m, orders)
+    cols = tuple(np.array([getattr(f, name) for f in fams], dtype=int)[:, None] for name in "pkqs")
+    for c in cols:
+        c.setflags(write=False)
+    return cols
 
 
 @functools.lru_cache(maxsize=1024)
@@ -384,8 +396,11 @@ def fresnel_coefficients(m, tau):
     >>> print(round(float(rp.real), 6), round(float(rl.real), 6))
     -0.2 0.2
     """
-    m = _validate.relative_index(m)
-    tau = np.asarray(tau, dtype=np.float64)
+    return _fresnel(_validate.relative_index(m), np.asarray(tau, dtype=np.float64))
+
+
+def _fresnel(m, tau):
+    """:func:`fresnel_coefficients` of a validated float m and a float64 array tau."""
     arg = m * m - np.cos(tau) ** 2
     ms = np.where(arg >= 0.0, np.sqrt(np.abs(arg)) + 0j, 1j * np.sqrt(np.abs(arg)))
     sin_t = np.sin(tau)
@@ -427,12 +442,13 @@ def go_amplitudes(m, x, rays, polarisation="perpendicular"):
     """
     m = _validate.relative_index(m)
     pol = _validate.polarisation(polarisation)
-    r_perp, r_par = fresnel_coefficients(m, rays.tau)
+    return _go_amplitudes(m, x, rays, pol, rays.p[:, None], rays.k[:, None], rays.q[:, None], rays.s[:, None])
+
+
+def _go_amplitudes(m, x, rays, pol, p, k, q, s):
+    """:func:`go_amplitudes` of validated m and pol, with the families' (p, k, q, s) as (F, 1) columns."""
+    r_perp, r_par = _fresnel(m, rays.tau)
     r = r_perp if pol == "perpendicular" else r_par
-    p = rays.p[:, None]
-    k = rays.k[:, None]
-    q = rays.q[:, None]
-    s = rays.s[:, None]
     eps = np.where(p == 0, r, (1.0 - r * r) * (-r) ** np.maximum(p - 1, 0))
     x = np.asarray(x, dtype=np.float64)
     delta = 2.0 * x * (np.sin(rays.tau) - p * m * np.sin(rays.tau_prime))

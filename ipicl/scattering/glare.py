@@ -25,7 +25,7 @@ import numpy as np
 
 from . import _validate
 from .debye import _remove_diffraction, debye_coefficients
-from .geometric import go_amplitudes, trace_rays
+from .geometric import _family_columns, _go_amplitudes, _traced, go_amplitudes, trace_rays
 from .mie import amplitude_sums
 
 __all__ = ["GlarePoints", "glare_points", "emitter_table", "clear_cache", "order_corrections"]
@@ -348,6 +348,14 @@ def _emitter_table_memo(m, pol, orders, threshold, x_bytes, theta_bytes):
     return _emitter_table(m, pol, orders, threshold, np.frombuffer(x_bytes), np.frombuffer(theta_bytes))
 
 
+@functools.lru_cache(maxsize=64)
+def _order_rows(m, orders):
+    """Row of ``orders`` (the correction table's order axis) of each ray family, read-only."""
+    rows = np.array([orders.index(int(p)) for p in _family_columns(m, orders)[0][:, 0]])
+    rows.setflags(write=False)
+    return rows
+
+
 def _emitter_table(m, pol, orders, threshold, x, theta):
     key = (m, pol, orders)
     table = _TABLES.get(key)
@@ -355,10 +363,9 @@ def _emitter_table(m, pol, orders, threshold, x, theta):
         table = _TABLES[key] = _CorrectionTable(m, pol, orders)
     table.ensure(float(x.min()), float(x.max()))
     corr = table.lookup(x, theta)
-    rays = trace_rays(m, theta, orders)
-    go = go_amplitudes(m, x[None, :], rays, pol)
-    index = {p: i for i, p in enumerate(orders)}
-    amp = go * corr[[index[p] for p in rays.p]]
+    rays = _traced(m, theta, orders)
+    go = _go_amplitudes(m, x[None, :], rays, pol, *_family_columns(m, orders))
+    amp = go * corr[_order_rows(m, orders)]
     mag = np.abs(amp)
     strongest = mag.max(axis=0)
     valid = rays.exists & (mag > 0.0) & (mag >= threshold * strongest)
