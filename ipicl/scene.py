@@ -14,6 +14,7 @@ reduced modulo 2 pi in float64 here.
 """
 
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -21,6 +22,11 @@ __all__ = ["Tracers", "Particles", "Emitters"]
 
 
 def _column(name, value, n=None, dtype=np.float64):
+    if isinstance(value, float) and dtype is np.float64:
+        # a scalar (an optimiser's parameter): the checks below reduce to this one
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite (no NaN or inf)")
+        return np.full(1 if n is None else n, value, dtype=np.float64)
     arr = np.atleast_1d(np.asarray(value))
     if arr.ndim != 1:
         raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
@@ -69,6 +75,15 @@ class Emitters:
         if group.size and (group.dtype.kind not in "iu" and not np.all(np.mod(group, 1) == 0)):
             raise ValueError("group must hold integers (particle indices)")
         object.__setattr__(self, "group", _column("group", group, n, np.int64))
+
+    @classmethod
+    def _built(cls, x, y, z, amplitude, group):
+        """Emitters of arrays the package has just built: 1-D, one length, float64 / complex128 /
+        int64 and finite by construction, so neither checked nor copied (the renderer's hot path)."""
+        em = object.__new__(cls)
+        for name, value in zip(("x", "y", "z", "amplitude", "group"), (x, y, z, amplitude, group)):
+            object.__setattr__(em, name, value)
+        return em
 
     def __len__(self):
         return self.x.size
@@ -208,10 +223,11 @@ class Particles:
         w, amp, valid = emitter_table(system, self.d, theta, orders=orders, threshold=threshold)
         amp = amp * np.exp(1j * illumination_phase(system, self.x, self.z))[:, None]
         rows, cols = np.nonzero(valid)
-        return Emitters(
-            x=self.x[rows] - w[rows, cols] * self.d[rows] / 2,
-            y=self.y[rows],
-            z=self.z[rows],
-            amplitude=amp[rows, cols],
-            group=rows,
+        # finite: the particle's checked parameters, |w| <= 1 and amplitudes that emitter_table keeps finite
+        return Emitters._built(
+            self.x[rows] - w[rows, cols] * self.d[rows] / 2,
+            self.y[rows],
+            self.z[rows],
+            amp[rows, cols],
+            rows.astype(np.int64),
         )
