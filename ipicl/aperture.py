@@ -66,10 +66,26 @@ def gaussian_expansion(terms=10):
     >>> round(abs(A.sum()), 4)
     0.9876
     """
+    A, B = _expansion(terms)
+    return A.copy(), B.copy()
+
+
+def _read_only(table):
+    table = np.array(table)
+    a, b = table[:, 0].copy(), table[:, 1].copy()
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
+
+
+_ARRAYS = {10: _read_only(_WB10), 15: _read_only(_WB15)}
+
+
+def _expansion(terms):
+    """:func:`gaussian_expansion`'s arrays, shared and read-only: the renderer asks on every call."""
     if terms not in TERMS:
         raise ValueError(f"terms must be one of {TERMS}, got {terms!r}")
-    table = np.array(_WB10 if terms == 10 else _WB15)
-    return table[:, 0].copy(), table[:, 1].copy()
+    return _ARRAYS[10 if terms == 10 else 15]
 
 
 def profile(t, terms=10):

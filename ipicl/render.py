@@ -30,7 +30,7 @@ its edge, so no pixel's value jumps with rounding. Both backends apply the same 
 import numpy as np
 
 from . import _cl
-from .aperture import gaussian_expansion
+from .aperture import _expansion
 
 __all__ = ["render", "MODES", "footprints"]
 
@@ -68,7 +68,7 @@ def _check_args(mode, precision, oversample, footprint, margin, terms):
         raise ValueError("oversample must be 1 for mode='field' (a sensor integrates intensity, not field)")
     footprint = _number("footprint", footprint, 1.0, 4.0)
     margin = _number("margin", margin, 0.0, 100.0)
-    gaussian_expansion(terms)
+    _expansion(terms)
     return oversample, footprint, margin
 
 
@@ -106,7 +106,12 @@ def footprints(system, emitters, shape=None, footprint=1.25, margin=8.0):
     -------
     col, row, radius_col, radius_row : ndarray of shape (E,), pixels
     """
-    b1, btx, bty = system._paraxial(emitters.z)
+    return _footprints(system, emitters, system._paraxial(emitters.z), shape, footprint, margin)
+
+
+def _footprints(system, emitters, paraxial, shape, footprint, margin):
+    """:func:`footprints` with ``system._paraxial(emitters.z)`` at hand."""
+    b1, btx, bty = paraxial
     a = 0.5 * system.aperture_diameter
     extra = margin * system.wavelength * system.sensor_distance / system.aperture_diameter + system.pixel_pitch
     col, row = system._pixels(emitters.x, emitters.y, b1, shape)
@@ -122,7 +127,8 @@ class _Geometry:
         s = oversample
         r0, c0, nr, nc = region
         self.shape_fine = (nr * s, nc * s)
-        col, row, rc, rr = footprints(system, em, shape, footprint, margin)
+        paraxial = system._paraxial(em.z)
+        col, row, rc, rr = _footprints(system, em, paraxial, shape, footprint, margin)
         # emitter centres and radii in fine-grid indices of the region
         self.cc = (col - c0 + 0.5) * s - 0.5
         self.rc = (row - r0 + 0.5) * s - 0.5
@@ -137,11 +143,11 @@ class _Geometry:
         lam = system.wavelength
         k = 2 * np.pi / lam
         a2 = (0.5 * system.aperture_diameter) ** 2
-        A, B = gaussian_expansion(terms)
+        A, B = _expansion(terms)
         x1, y1, z = em.x[keep], em.y[keep], em.z[keep]
         b2 = system.sensor_distance
         # A_1 = 1 for the thin lens (OpticalSystem._paraxial)
-        b1, btx, bty = system._paraxial(z)
+        b1, btx, bty = (v[keep] for v in paraxial)
         phase = np.mod(k * system.n_medium * z + 0.5 * k * (x1 ** 2 + y1 ** 2) / b1, 2 * np.pi)
         pref = -em.amplitude[keep] * np.exp(1j * phase) * system.pixel_pitch / (lam ** 2 * b1 * b2)
         ax = B[None, :] / a2 - 0.5j * k * (btx / (b1 * b2))[:, None]
@@ -174,8 +180,12 @@ def _table(c, q, u0, du, j0, n):
 
 def _footprint_weight(cols, rows, cc, rc, rad_c, rad_r):
     """1 inside the footprint ellipse, falling linearly in rho^2 to 0 at its edge."""
-    rho2 = ((cols[None, :] - cc) / rad_c) ** 2 + ((rows[:, None] - rc) / rad_r) ** 2
-    return np.clip((1.0 - rho2) / _TAPER, 0.0, 1.0)
+    w = ((cols[None, :] - cc) / rad_c) ** 2 + (((rows - rc) / rad_r) ** 2)[:, None]
+    # in place: a pass over the footprint each, no temporaries (rho2 is never NaN, so this is clip)
+    np.subtract(1.0, w, out=w)
+    w /= _TAPER
+    np.minimum(w, 1.0, out=w)
+    return np.maximum(w, 0.0, out=w)
 
 
 def _render_numpy(geo, mode):
@@ -192,7 +202,7 @@ def _render_numpy(geo, mode):
         X = _table(geo.x_c[e], geo.x_q[e], geo.x_u0[e], geo.du, c_lo, c_hi - c_lo)
         Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
         f = Y.T @ X
-        f = f * _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), np.arange(r_lo, r_hi, dtype=np.float64),
+        f *= _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), np.arange(r_lo, r_hi, dtype=np.float64),
                                   geo.cc[e], geo.rc[e], geo.rad_c[e], geo.rad_r[e])
         view = acc[r_lo:r_hi, c_lo:c_hi]
         if coherent:
@@ -361,7 +371,9 @@ def _apply_field_phase(field, geo):
     # separable: one complex exponential per row and per column, not per pixel
     ex = np.exp(1j * np.mod(ck * x2 ** 2, 2 * np.pi))
     ey = np.exp(1j * np.mod(ck * y2 ** 2, 2 * np.pi))
-    return field * ey[:, None] * ex[None, :]
+    out = field * ey[:, None]
+    out *= ex[None, :]
+    return out
 
 
 def render(system, scene, shape=None, *, mode="intensity", precision="single", queue=None,
