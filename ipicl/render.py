@@ -178,9 +178,12 @@ def _table(c, q, u0, du, j0, n):
     return c[:, None] * np.exp(-q[:, None] * (u * u)[None, :])
 
 
-def _footprint_weight(cols, rows, cc, rc, rad_c, rad_r):
-    """1 inside the footprint ellipse, falling linearly in rho^2 to 0 at its edge."""
-    w = ((cols[None, :] - cc) / rad_c) ** 2 + (((rows - rc) / rad_r) ** 2)[:, None]
+def _footprint_weight(cols, b, cc, rad_c):
+    """1 inside the footprint ellipse, falling linearly in rho^2 to 0 at its edge.
+
+    ``b`` is the rows' part of rho^2, a column (rows, 1).
+    """
+    w = ((cols[None, :] - cc) / rad_c) ** 2 + b
     # in place: a pass over the footprint each, no temporaries (rho2 is never NaN, so this is clip)
     np.subtract(1.0, w, out=w)
     w /= _TAPER
@@ -192,6 +195,7 @@ def _render_numpy(geo, mode):
     nrf, ncf = geo.shape_fine
     coherent = mode in ("intensity", "modulus", "field")
     acc = np.zeros((nrf, ncf), np.complex128 if coherent else np.float64)
+    rows_key = Y = b = None
     for e in range(len(geo)):
         c_lo = max(0, int(np.ceil(geo.cc[e] - geo.rad_c[e])))
         c_hi = min(ncf, int(np.floor(geo.cc[e] + geo.rad_c[e])) + 1)
@@ -200,10 +204,14 @@ def _render_numpy(geo, mode):
         if c_hi <= c_lo or r_hi <= r_lo:
             continue
         X = _table(geo.x_c[e], geo.x_q[e], geo.x_u0[e], geo.du, c_lo, c_hi - c_lo)
-        Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
+        # a particle's glare points differ only in x: they share the row factors and the rows' weight
+        key = (r_lo, r_hi, geo.y_u0[e], geo.rc[e], geo.rad_r[e], geo.y_c[e].tobytes(), geo.y_q[e].tobytes())
+        if key != rows_key:
+            rows_key = key
+            Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
+            b = (((np.arange(r_lo, r_hi, dtype=np.float64) - geo.rc[e]) / geo.rad_r[e]) ** 2)[:, None]
         f = Y.T @ X
-        f *= _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), np.arange(r_lo, r_hi, dtype=np.float64),
-                                  geo.cc[e], geo.rc[e], geo.rad_c[e], geo.rad_r[e])
+        f *= _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), b, geo.cc[e], geo.rad_c[e])
         view = acc[r_lo:r_hi, c_lo:c_hi]
         if coherent:
             view += f
