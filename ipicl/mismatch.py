@@ -118,8 +118,9 @@ def fit_gain_offset(sim, obs):
     o = obs.ravel()
     sm = s.mean(axis=1)
     om = o.mean()
-    var = ((s - sm[:, None]) ** 2).mean(axis=1)
-    cov = ((s - sm[:, None]) * (o - om)[None]).mean(axis=1)
+    free = s - sm[:, None]
+    var = (free * free).mean(axis=1)
+    cov = (free * (o - om)[None]).mean(axis=1)
     a = np.where(var > 0, np.maximum(cov, 0) / np.where(var > 0, var, 1), 0.0)
     b = om - a * sm
     return a, b
@@ -192,8 +193,12 @@ def residual_mismatch(sim, obs):
     if total == 0:
         out = np.ones(sim.shape[0])
     else:
-        r = obs[None] - a[:, None, None] * sim - b[:, None, None]
-        out = (r * r).sum(axis=(1, 2)) / total
+        # r = obs - a sim - b, squared, in one buffer
+        r = a[:, None, None] * sim
+        np.subtract(obs[None], r, out=r)
+        r -= b[:, None, None]
+        r *= r
+        out = r.sum(axis=(1, 2)) / total
     return float(out[0]) if single else out
 
 
