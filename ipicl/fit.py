@@ -338,12 +338,16 @@ class _Problem:
                 img = (self._share(img, bg.own, self._power_target, 2) if free else 1.0) * img + bg.own
             return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
-            f = render(self.system, part, self.shape, mode="field", **kw) * np.exp(-1j * piston_phase(self.system, x, z))
+            # in place: every full-snippet pass saved counts at tens of thousands of evaluations
+            f = render(self.system, part, self.shape, mode="field", **kw)
+            f *= np.exp(-1j * piston_phase(self.system, x, z))
             if beta is None:
                 beta = self._fit_coupling(f)
             self.last_coupling = beta
-            g = beta * f + bg.field
-            img = g.real ** 2 + g.imag ** 2
+            g = beta * f
+            g += bg.field
+            img = g.real * g.real
+            img += g.imag * g.imag
         else:
             img = render(self.system, part, self.shape, mode=mode, **kw)
             if bg is not None:
@@ -387,13 +391,21 @@ class _Problem:
         (A = 1 otherwise).
         """
         bg = self.background
+        free = self.st.free_amplitude
+        # the columns are written in place into one (K, P) array: no stack of temporaries
+        cols = np.empty((4 if free else 3, f.size))
+        own, re, im = (cols[i].reshape(f.shape) for i in (0, -2, -1))
+        np.multiply(f.real, f.real, out=own)
+        own += f.imag * f.imag
         cross = f * np.conj(bg.field)
-        own = (f.real ** 2 + f.imag ** 2).ravel()
-        re, im = 2 * cross.real.ravel(), -2 * cross.imag.ravel()
-        if not self.st.free_amplitude:
-            _, c, s = self._lstsq(np.stack([own + bg.power.ravel(), re, im]), self._power_target)
+        np.multiply(cross.real, 2, out=re)
+        np.multiply(cross.imag, -2, out=im)
+        if not free:
+            own += bg.power
+            _, c, s = self._lstsq(cols, self._power_target)
             return np.exp(1j * float(np.arctan2(s, c))) if (c or s) else 1.0 + 0j
-        a2, a0, c, s = self._lstsq(np.stack([own, bg.power.ravel(), re, im]), self._power_target)
+        cols[1] = bg.power.ravel()
+        a2, a0, c, s = self._lstsq(cols, self._power_target)
         psi = float(np.arctan2(s, c)) if (c or s) else 0.0
         if not a0 > 0:
             return np.exp(1j * psi)
