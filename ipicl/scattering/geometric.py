@@ -251,14 +251,20 @@ def _traced(m, theta, orders):
     return _trace_rays(m, theta, orders)
 
 
+def _family_constants(m, p, k, q, s):
+    """What :func:`go_amplitudes` needs of the families' (p, k, q, s) columns (F, 1), with m."""
+    return p == 0, np.maximum(p - 1, 0), p * m, 0.5 * np.pi * (p - 2 * k + 0.5 * s - 0.5 * q)
+
+
 @lru_cache(maxsize=64)
 def _family_columns(m, orders):
-    """(p, k, q, s) of the families of ``_families(m, orders)`` as int columns (F, 1), read-only."""
+    """p and :func:`_family_constants` of the families of ``_families(m, orders)``, read-only."""
     fams = _families(m, orders)
-    cols = tuple(np.array([getattr(f, name) for f in fams], dtype=int)[:, None] for name in "pkqs")
-    for c in cols:
+    cols = [np.array([getattr(f, name) for f in fams], dtype=int)[:, None] for name in "pkqs"]
+    out = (cols[0],) + _family_constants(m, *cols)
+    for c in out:
         c.setflags(write=False)
-    return cols
+    return out
 
 
 @functools.lru_cache(maxsize=1024)
@@ -396,17 +402,19 @@ def fresnel_coefficients(m, tau):
     >>> print(round(float(rp.real), 6), round(float(rl.real), 6))
     -0.2 0.2
     """
-    return _fresnel(_validate.relative_index(m), np.asarray(tau, dtype=np.float64))
+    m = _validate.relative_index(m)
+    tau = np.asarray(tau, dtype=np.float64)
+    sin_t = np.sin(tau)
+    return _fresnel(m, tau, sin_t, "perpendicular"), _fresnel(m, tau, sin_t, "parallel")
 
 
-def _fresnel(m, tau):
-    """:func:`fresnel_coefficients` of a validated float m and a float64 array tau."""
+def _fresnel(m, tau, sin_t, pol):
+    """One of :func:`fresnel_coefficients` for a validated float m, float64 tau and its sine."""
     arg = m * m - np.cos(tau) ** 2
     ms = np.where(arg >= 0.0, np.sqrt(np.abs(arg)) + 0j, 1j * np.sqrt(np.abs(arg)))
-    sin_t = np.sin(tau)
-    r_perp = (sin_t - ms) / (sin_t + ms)
-    r_par = (m * m * sin_t - ms) / (m * m * sin_t + ms)
-    return r_perp, r_par
+    if pol == "perpendicular":
+        return (sin_t - ms) / (sin_t + ms)
+    return (m * m * sin_t - ms) / (m * m * sin_t + ms)
 
 
 def go_amplitudes(m, x, rays, polarisation="perpendicular"):
@@ -442,17 +450,18 @@ def go_amplitudes(m, x, rays, polarisation="perpendicular"):
     """
     m = _validate.relative_index(m)
     pol = _validate.polarisation(polarisation)
-    return _go_amplitudes(m, x, rays, pol, rays.p[:, None], rays.k[:, None], rays.q[:, None], rays.s[:, None])
+    return _go_amplitudes(m, x, rays, pol, *_family_constants(
+        m, rays.p[:, None], rays.k[:, None], rays.q[:, None], rays.s[:, None]))
 
 
-def _go_amplitudes(m, x, rays, pol, p, k, q, s):
-    """:func:`go_amplitudes` of validated m and pol, with the families' (p, k, q, s) as (F, 1) columns."""
-    r_perp, r_par = _fresnel(m, rays.tau)
-    r = r_perp if pol == "perpendicular" else r_par
-    eps = np.where(p == 0, r, (1.0 - r * r) * (-r) ** np.maximum(p - 1, 0))
+def _go_amplitudes(m, x, rays, pol, reflection, power, pm, branch):
+    """:func:`go_amplitudes` of validated m and pol, with the families' :func:`_family_constants`."""
+    sin_t = np.sin(rays.tau)
+    r = _fresnel(m, rays.tau, sin_t, pol)
+    eps = np.where(reflection, r, (1.0 - r * r) * (-r) ** power)
     x = np.asarray(x, dtype=np.float64)
-    delta = 2.0 * x * (np.sin(rays.tau) - p * m * np.sin(rays.tau_prime))
-    phase = delta + 0.5 * np.pi + 0.5 * np.pi * (p - 2 * k + 0.5 * s - 0.5 * q)
+    delta = 2.0 * x * (sin_t - pm * np.sin(rays.tau_prime))
+    phase = delta + 0.5 * np.pi + branch
     amp = x * eps * np.sqrt(rays.divergence) * np.exp(-1j * phase)
     return np.where(rays.exists, amp, 0.0)
 

@@ -247,10 +247,11 @@ class _CorrectionTable:
     def lookup(self, x, theta):
         """Bilinear interpolation in (ln x, theta): ndarray shape (len(orders), N)."""
         u = np.log(x) / _LOG_X_STEP - self.j0
-        i = np.clip(np.floor(u).astype(int), 0, self.values.shape[0] - 2)
+        # np.minimum/np.maximum: np.clip's wrapper costs more than the lookup on one particle
+        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), self.values.shape[0] - 2)
         fu = (u - i)[:, None]
         v = theta / (_THETA_GRID[1] - _THETA_GRID[0])
-        j = np.clip(np.floor(v).astype(int), 0, _THETA_GRID.size - 2)
+        j = np.minimum(np.maximum(np.floor(v).astype(int), 0), _THETA_GRID.size - 2)
         fv = (v - j)[:, None]
         val = self.values
         lower = val[i, :, j] * (1.0 - fv) + val[i, :, j + 1] * fv
@@ -364,7 +365,7 @@ def _emitter_table(m, pol, orders, threshold, x, theta):
     table.ensure(float(x.min()), float(x.max()))
     corr = table.lookup(x, theta)
     rays = _traced(m, theta, orders)
-    go = _go_amplitudes(m, x[None, :], rays, pol, *_family_columns(m, orders))
+    go = _go_amplitudes(m, x[None, :], rays, pol, *_family_columns(m, orders)[1:])
     amp = go * corr[_order_rows(m, orders)]
     mag = np.abs(amp)
     strongest = mag.max(axis=0)
