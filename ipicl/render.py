@@ -137,19 +137,22 @@ class _Geometry:
         keep = ((self.cc + self.rad_c >= 0) & (self.cc - self.rad_c <= nc * s - 1)
                 & (self.rc + self.rad_r >= 0) & (self.rc - self.rad_r <= nr * s - 1))
         self.index = np.nonzero(keep)[0]
-        for name in ("cc", "rc", "rad_c", "rad_r"):
-            setattr(self, name, getattr(self, name)[keep])
+        every = self.index.size == keep.size
+        if not every:
+            for name in ("cc", "rc", "rad_c", "rad_r"):
+                setattr(self, name, getattr(self, name)[keep])
 
         lam = system.wavelength
         k = 2 * np.pi / lam
         a2 = (0.5 * system.aperture_diameter) ** 2
         A, B = _expansion(terms)
-        x1, y1, z = em.x[keep], em.y[keep], em.z[keep]
+        # one particle's window keeps every emitter: no copies then
+        x1, y1, z, amplitude = (v if every else v[keep] for v in (em.x, em.y, em.z, em.amplitude))
         b2 = system.sensor_distance
         # A_1 = 1 for the thin lens (OpticalSystem._paraxial)
-        b1, btx, bty = (v[keep] for v in paraxial)
+        b1, btx, bty = (v if every else v[keep] for v in paraxial)
         phase = np.mod(k * system.n_medium * z + 0.5 * k * (x1 ** 2 + y1 ** 2) / b1, 2 * np.pi)
-        pref = -em.amplitude[keep] * np.exp(1j * phase) * system.pixel_pitch / (lam ** 2 * b1 * b2)
+        pref = -amplitude * np.exp(1j * phase) * system.pixel_pitch / (lam ** 2 * b1 * b2)
         ax = B[None, :] / a2 - 0.5j * k * (btx / (b1 * b2))[:, None]
         ay = B[None, :] / a2 - 0.5j * k * (bty / (b1 * b2))[:, None]
         # sensor coordinate of fine sample j: x2 = x2_0 + j * dx
