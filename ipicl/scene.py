@@ -26,7 +26,8 @@ def _column(name, value, n=None, dtype=np.float64):
         # a scalar (an optimiser's parameter): the checks below reduce to this one
         if not math.isfinite(value):
             raise ValueError(f"{name} must be finite (no NaN or inf)")
-        return np.full(1 if n is None else n, value, dtype=np.float64)
+        arr = np.array([value], dtype=np.float64)
+        return arr if n is None or n == 1 else np.repeat(arr, n)
     arr = np.atleast_1d(np.asarray(value))
     if arr.ndim != 1:
         raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {arr.shape}")
@@ -189,7 +190,7 @@ class Particles:
         n = max(np.size(v) for v in (self.x, self.y, self.z, self.d))
         for name in ("x", "y", "z", "d"):
             object.__setattr__(self, name, _column(name, getattr(self, name), n))
-        if np.any(self.d <= 0):
+        if (self.d <= 0).any():
             raise ValueError("d must be > 0 (particle diameter in metres)")
 
     def __len__(self):
