@@ -66,6 +66,12 @@ _RIM_HALF_WIDTH_PX = 1.5
 # Share of angular sectors in which a second-pass circle must be brighter just inside its rim
 # than just outside (noise gives one half on average).
 _STEP_FRACTION = 0.8
+# A second-pass circle failing that share is still kept if it passes this lower share and
+# its disc is crossed by fringes of the frame's fringe direction: the anisotropy of its
+# gradient energy along that direction (0 for isotropic noise, 1 for ideal fringes) is at
+# least _FRINGE_ANISOTROPY.
+_STEP_FRACTION_FRINGED = 0.6
+_FRINGE_ANISOTROPY = 0.2
 # Level (fraction of the step from outside to inside) at which the intensity crosses a PI's
 # geometric rim: the field is at half its inside value there, the intensity at a quarter.
 _RIM_LEVEL = 0.25
@@ -573,10 +579,23 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         low = research * threshold
         n_first = len(boxes)
         boxes = _accept(vol, radii, _peaks(vol.max(axis=0), min_dist, low), min_dist, low,
-                        None, edge_tolerance, boxes)
-        boxes = boxes[:n_first] + [b for b in boxes[n_first:]
-                                   if _step_fraction(smooth, b) >= _STEP_FRACTION
-                                   and _step_z(img, b, noise) >= _Z_MIN]
+                        None, edge_tolerance, boxes, resolved=True)
+        # All PIs of a frame share one fringe direction (set by the scattering plane), which
+        # the first-pass PIs show; noise has none. A dim PI whose rim sectors are mixed up
+        # with its neighbours' fringes still carries that direction inside its disc. Not in
+        # a noisy frame: there it let in a bubble's weaker glare disc, which has the same
+        # fringes (one more false box on the synthetic demo frames).
+        grad = (ndi.sobel(smooth, 1), ndi.sobel(smooth, 0))
+        across = None if noisy else _fringe_direction(grad, boxes[:n_first])
+
+        def passes(b):
+            frac = _step_fraction(smooth, b)
+            if frac < _STEP_FRACTION and not (
+                    frac >= _STEP_FRACTION_FRINGED
+                    and _fringe_anisotropy(grad, b, across) >= _FRINGE_ANISOTROPY):
+                return False
+            return _step_z(img, b, noise) >= _Z_MIN
+        boxes = boxes[:n_first] + [b for b in boxes[n_first:] if passes(b)]
     if system is not None:
         boxes = _drop_glare_partners(smooth, boxes)
     boxes = [_rim_radius(smooth, b) for b in boxes]
@@ -634,6 +653,52 @@ def _step_fraction(img, box, sectors=32):
                                 order=1, mode="nearest")
         return v.reshape(6, sectors, 3).mean(axis=(0, 2))
     return float(np.mean(band(0.7, 0.95) > band(1.05, 1.3)))
+
+
+def _gradient_tensor(grad, box):
+    """Mean gradient structure tensor (2 x 2, x then y) over the disc of 0.85 radii."""
+    gx, gy = grad
+    r = 0.425 * box.d_px
+    m, n = gx.shape
+    r0, r1 = max(int(box.y_px - r) - 1, 0), min(int(box.y_px + r) + 2, m)
+    c0, c1 = max(int(box.x_px - r) - 1, 0), min(int(box.x_px + r) + 2, n)
+    yy, xx = np.ogrid[r0:r1, c0:c1]
+    disc = np.hypot(yy - box.y_px, xx - box.x_px) <= r
+    if not disc.any():
+        return np.zeros((2, 2))
+    x, y = gx[r0:r1, c0:c1][disc], gy[r0:r1, c0:c1][disc]
+    xy = float(np.mean(x * y))
+    return np.array([[np.mean(x * x), xy], [xy, np.mean(y * y)]])
+
+
+def _fringe_direction(grad, boxes):
+    """Unit vector (x, y) across the fringes of the PIs in ``boxes``, or None.
+
+    The dominant eigenvector of the sum of the PIs' structure tensors, each normalised to
+    unit trace so that bright PIs do not outvote dim ones.
+    """
+    total = np.zeros((2, 2))
+    for b in boxes:
+        t = _gradient_tensor(grad, b)
+        if np.trace(t) > 0:
+            total += t / np.trace(t)
+    if not np.trace(total) > 0:
+        return None
+    return np.linalg.eigh(total)[1][:, 1]
+
+
+def _fringe_anisotropy(grad, box, across):
+    """(E_across - E_along) / (E_across + E_along) of the gradient energy in ``box``'s disc.
+
+    ``across`` is the unit vector across the frame's fringes. Isotropic noise gives about 0,
+    fringes of that direction up to 1; 0 where there is no direction or no gradient.
+    """
+    if across is None:
+        return 0.0
+    t = _gradient_tensor(grad, box)
+    along = np.array([-across[1], across[0]])
+    e_across, e_along = across @ t @ across, along @ t @ along
+    return float((e_across - e_along) / max(e_across + e_along, 1e-12))
 
 
 def _pixel_noise(img):
@@ -728,8 +793,10 @@ def _explain(vx, vy, boxes, pad, half_width, mask=None):
             mask[r0:r1, c0:c1][ring] = 1.0
 
 
-def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, boxes):
-    """``boxes`` extended by the peaks that pass the mirror test, refined to sub-pixel."""
+def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, boxes,
+            resolved=False):
+    """``boxes`` extended by the peaks that pass the mirror test, refined to sub-pixel; with
+    ``resolved``, only peaks whose best radius lies inside the searched range."""
     idx = vol.argmax(axis=0)
     best = np.take_along_axis(vol, idx[None], axis=0)[0]
     if false_rate is not None and len(peaks):
@@ -749,6 +816,10 @@ def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, 
     boxes = list(boxes)
     for row, col in peaks:
         k = idx[row, col]
+        if resolved and not 0 < k < len(radii) - 1:
+            # The score still rises beyond the searched range: no circle of a size in it.
+            # Noise circles at a low threshold pile up at the smallest radius.
+            continue
         r = radii[k]
         if 0 < k < len(radii) - 1:
             r += _parabola_offset(vol[k - 1, row, col], vol[k, row, col],

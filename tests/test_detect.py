@@ -318,10 +318,31 @@ def test_labelme_malformed(tmp_path, doc, message):
         boxes_from_labelme(p)
 
 
-# Overall F1 measured on the six fj_ipi frames with the default settings is 0.848
-# (bench/results/detection.md; 0.828 without the second pass, 0.839 before the changes of
-# December 2026); the test allows a small margin below it.
-REAL_F1_MIN = 0.835
+def test_fringe_anisotropy_tells_fringes_from_noise():
+    # The frame's fringe direction is learned from fringed PIs; a disc of the same fringes
+    # scores near 1 along it, a disc of isotropic noise near 0.
+    from scipy import ndimage as ndi
+
+    from ipicl.detect import _fringe_anisotropy, _fringe_direction
+
+    pis = [(100.0, 100.0, 27.0, 100, 7.0, 0.3), (250.0, 110.0, 28.0, 80, 6.0, 0.3)]
+    img, _ = synthetic_frame(0, noise=0.5, pis=pis, shape=(240, 480))
+    img[60:140, 340:420] += np.random.default_rng(1).normal(0.0, 20.0, (80, 80))
+    smooth = ndi.gaussian_filter(img, 1.0)
+    grad = (ndi.sobel(smooth, 1), ndi.sobel(smooth, 0))
+    across = _fringe_direction(grad, [Box(x, y, 2 * r) for x, y, r, *_ in pis])
+    assert abs(abs(across[0]) - np.cos(0.3)) < 0.05
+    fringed = _fringe_anisotropy(grad, Box(100.0, 100.0, 54.0), across)
+    noise = _fringe_anisotropy(grad, Box(380.0, 100.0, 54.0), across)
+    assert fringed > 0.8
+    assert abs(noise) < 0.2
+
+
+# Overall F1 measured on the six fj_ipi frames with the default settings is 0.866
+# (bench/results/detection.md; 0.848 before the fringe-direction path and the resolved-radius
+# rule of the second pass, 0.828 without the second pass); the test allows a small margin
+# below it.
+REAL_F1_MIN = 0.855
 
 
 def test_real_frames_f1():
