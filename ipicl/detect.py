@@ -30,7 +30,9 @@ boundary across which the intensity drops from inside to outside.
    frame is scored again with a lower threshold; a new circle must also be brighter just
    inside its rim than just outside in most directions (intensities of overlapping PIs add, so
    this holds under a neighbour too, while noise makes it hold in half of them), by a step
-   that stands out of the pixel noise.
+   that stands out of the pixel noise; in fewer directions will do if its disc carries
+   fringes of the direction the frame's PIs share. A circle whose best radius is at the end
+   of the searched range is not taken.
 7. *Glare points* (with a system): the dimmer of two same-size discs on one row, less than
    1.5 radii apart, is the other glare point of the same particle.
 8. *Rim*: the radius is moved from the steepest drop to where the intensity is a quarter of
@@ -472,10 +474,13 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         Second pass: the rims of the PIs found are removed from the edge field and the frame
         is searched again down to a score of ``research * threshold`` (in a frame without
         significant pixel noise, a circle at least 60 % outside the removed rims is scored
-        over that part); a circle found then is kept only if, in at least 80 % of the angular
-        sectors around it, the frame is brighter just inside its rim than just outside, and
-        that step stands 5 standard errors above the pixel noise. Default 0.8; ``None`` skips
-        the second pass. In [0.1, 1].
+        over that part); a circle found then is kept only if its best radius lies inside the
+        searched range, if in at least 80 % of the angular sectors around it the frame is
+        brighter just inside its rim than just outside (60 % where, in a frame without
+        significant pixel noise, its disc's gradient energy is anisotropic by at least 0.2
+        along the fringe direction of the first-pass PIs), and if that step stands 5
+        standard errors above the pixel noise. Default 0.8; ``None`` skips the second pass.
+        In [0.1, 1].
 
     Returns
     -------
