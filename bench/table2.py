@@ -72,7 +72,7 @@ def run_frame(args):
     img, truth = make_frame(system, n, shape, seed, noise_var, brightness)
     err = box_errors(seed, n)
     out = dict(truth=np.c_[truth.x, truth.y, truth.z, truth.d], ioa=synth.cumulative_ioa(system, truth, shape),
-               density=synth.source_density(system, truth, shape), status={})
+               density=synth.source_density(system, truth, shape), status={}, uncertainty={})
     fft = []
     for b in truth_boxes(system, truth, shape, err, 1):
         try:
@@ -89,6 +89,7 @@ def run_frame(args):
         P = res.particles
         out[label] = (np.c_[P.x, P.y, P.z, P.d], time.perf_counter() - t0)
         out["status"][label] = list(res.status)
+        out["uncertainty"][label] = np.c_[tuple(res.uncertainty[k] for k in "xyzd")]
     return out
 
 
@@ -96,7 +97,7 @@ def write_particles(path, jobs, frames):
     """One CSV row per particle (metres); the frame columns repeat so the file stands alone."""
     cols = ["seed", "particle", "x", "y", "z", "d", "ioa", "fft_d"]
     for tag in ("inv1", "inv5"):
-        cols += [f"{tag}_{k}" for k in ("x", "y", "z", "d", "status")]
+        cols += [f"{tag}_{k}" for k in ("x", "y", "z", "d", "status", "ux", "uy", "uz", "ud")]
     cols += ["density", "rows", "cols", "noise_var", "brightness"]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -106,6 +107,7 @@ def write_particles(path, jobs, frames):
                 row = [seed, i, *(f"{v:.9g}" for v in t), f"{f['ioa'][i]:.6g}", f"{f['FFT+BB (+-1 px)'][0][i, 3]:.9g}"]
                 for label in ("InvP (+-1 px)", "InvP (+-5 px)"):
                     row += [f"{v:.9g}" for v in f[label][0][i]] + [f["status"][label][i]]
+                    row += [f"{v:.9g}" for v in f["uncertainty"][label][i]]
                 row += [f"{f['density']:.6g}", shape[0], shape[1], noise_var, brightness]
                 w.writerow(row)
 
@@ -173,6 +175,17 @@ def main():
             sel = status == name
             lines.append(f"| {label} | {name} | {sel.sum()} | {int(np.sum(~(err[sel, 3] <= 10)))} | "
                          f"{np.nanmedian(err[sel, 3]):.3f} | {np.nanmedian(err[sel, 2]):.2f} |")
+    lines += ["", "Reported uncertainty: share of particles with |error| <= 2 x uncertainty (0.95 for a calibrated",
+              "Gaussian standard deviation), isolated (IoA 0) and overlapped:", "",
+              "| method | particles | x | y | z | d |", "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for label in labels[1:]:
+        err = np.abs(np.concatenate([f[label][0] for f in frames]) - truth)
+        unc = np.concatenate([f["uncertainty"][label] for f in frames])
+        for name, sel in (("isolated", ioa == 0), ("overlapped", ioa > 0)):
+            ok = sel & np.isfinite(unc).all(axis=1)
+            if ok.any():
+                c = (err[ok] <= 2 * unc[ok]).mean(axis=0)
+                lines.append(f"| {label} | {name} ({ok.sum()}) | {c[0]:.2f} | {c[1]:.2f} | {c[2]:.2f} | {c[3]:.2f} |")
     lines += ["", "Median |d error| (um) against cumulative IoA (fig. 18):", "", "| IoA | n | FFT+BB | InvP +-1 px |", "| --- | ---: | ---: | ---: |"]
     fft_d = np.abs(np.concatenate([f[labels[0]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
     inv_d = np.abs(np.concatenate([f[labels[1]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
