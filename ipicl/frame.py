@@ -304,7 +304,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         independent, so the result is the same; each worker is a fresh single-threaded process
         (about half a second to start) that opens its own OpenCL context. For a batch of frames,
         running frames in parallel (``ipicl fit``, :func:`ipicl.fit_frames`) keeps more cores busy;
-        this is for the wall time of one frame.
+        this is for the wall time of one frame. As with any spawned process pool, a script that
+        calls this must keep its main code under ``if __name__ == "__main__":``.
     **settings
         Fields of :class:`ipicl.fit.FitSettings`.
 
