@@ -163,43 +163,87 @@ def _brightness(image, box):
     return float(patch.mean()) if patch.size else 0.0
 
 
-def _joint_polish(img, system, boxes, cluster, est, coupling, st, u, budget):
-    """Refine all particles of a cluster together on the residual of their common window.
+class _Joint:
+    """A cluster's common window, its observed snippet, the bounds of its 4N parameters, and the
+    model image of all its particles together.
 
     Each particle's field enters with its fitted amplitude and phase (``coupling``: a complex
-    number per particle index) in place of its piston phase, held fixed. Returns the new estimates (rows of x, y, z, d for ``cluster``) or None
-    when the joint fit does not lower the residual.
+    number per particle index) in place of its piston phase, held fixed.
     """
-    probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
-    wins = [p.window for p in probs]
-    r0, c0 = min(w[0] for w in wins), min(w[1] for w in wins)
-    r1, c1 = max(w[0] + w[2] for w in wins), max(w[1] + w[3] for w in wins)
-    window = (r0, c0, r1 - r0, c1 - c0)
-    obs = img[r0:r1, c0:c1]
-    start = np.array([est[i] for i in cluster], dtype=float)
-    lower = np.array([p.lower for p in probs])
-    upper = np.array([p.upper for p in probs])
+
+    def __init__(self, img, system, boxes, cluster, coupling, st, u):
+        probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
+        wins = [p.window for p in probs]
+        r0, c0 = min(w[0] for w in wins), min(w[1] for w in wins)
+        r1, c1 = max(w[0] + w[2] for w in wins), max(w[1] + w[3] for w in wins)
+        self.window = (r0, c0, r1 - r0, c1 - c0)
+        self.obs = img[r0:r1, c0:c1]
+        self.lower = np.array([p.lower for p in probs])
+        self.upper = np.array([p.upper for p in probs])
+        self.beta = [coupling[i] for i in cluster]
+        self.system, self.st, self.shape = system, st, img.shape
+
+    def image(self, v):
+        """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4))."""
+        st = self.st
+        kw = dict(window=self.window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
+        f = 0
+        for k, (x, y, z, d) in enumerate(np.reshape(v, (-1, 4))):
+            f = f + render(self.system, Particles(x, y, z, d), self.shape, mode="field", **kw) * (
+                self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
+        sim = f.real ** 2 + f.imag ** 2
+        return np.sqrt(sim) if st.observable == "modulus" else sim
+
+    def residual(self, v):
+        return mismatch.residual_mismatch(self.image(v), self.obs)
+
+
+def _joint_polish(joint, start, budget):
+    """Refine all particles of a cluster together on the residual of their common window.
+
+    Returns the new estimates (rows of x, y, z, d) or None when the joint fit does not lower
+    the residual.
+    """
+    lower, upper = joint.lower.copy(), joint.upper.copy()
     for k, d in enumerate(start[:, 3]):
         # each d stays on its fringe branch: the sweeps chose the branch
-        per = _fringe_period(system, d) or 1e-6
+        per = _fringe_period(joint.system, d) or 1e-6
         lower[k, 3], upper[k, 3] = max(lower[k, 3], d - per / 3), min(upper[k, 3], d + per / 3)
     start = np.clip(start, lower, upper)
-    kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
-
-    beta = [coupling[i] for i in cluster]
-
-    def fun(v):
-        q = v.reshape(-1, 4)
-        f = 0
-        for k, (x, y, z, d) in enumerate(q):
-            f = f + render(system, Particles(x, y, z, d), img.shape, mode="field", **kw) * (
-                beta[k] * np.exp(-1j * piston_phase(system, x, z)))
-        sim = f.real ** 2 + f.imag ** 2
-        return mismatch.residual_mismatch(np.sqrt(sim) if st.observable == "modulus" else sim, obs)
-
-    f0 = fun(start.ravel())
-    v, f = _minimise(fun, start.ravel(), lower.ravel(), upper.ravel(), st.local_algorithm, budget, st.xtol)
+    f0 = joint.residual(start.ravel())
+    st = joint.st
+    v, f = _minimise(joint.residual, start.ravel(), lower.ravel(), upper.ravel(), st.local_algorithm, budget, st.xtol)
     return v.reshape(-1, 4) if f < f0 else None
+
+
+def _joint_spread(joint, est):
+    """Standard deviations (N, 4) of the cluster's (x, y, z, d) from the joint Gauss-Newton curvature.
+
+    As ``fit._fisher_covariance`` for one particle, but over all 4N parameters of the cluster's
+    window with one gain and offset: a particle's marginal variance then includes its
+    correlation with its neighbours' parameters, which the one-at-a-time fit holds fixed.
+    """
+    base = joint.image(est.ravel())
+    a, _ = mismatch.fit_gain_offset(base[None], joint.obs)
+    span = (joint.upper - joint.lower).ravel()
+    n = est.shape[0]
+    h = np.empty(4 * n)
+    h.reshape(n, 4)[:, :3] = 1e-3 * span.reshape(n, 4)[:, :3]
+    h.reshape(n, 4)[:, 3] = [(_fringe_period(joint.system, d) or 1e-6) / 20 for d in est[:, 3]]
+    cols = []
+    for j in range(4 * n):
+        dv = np.zeros(4 * n)
+        dv[j] = h[j]
+        cols.append(a[0] * (joint.image(est.ravel() + dv) - joint.image(est.ravel() - dv)).ravel() / (2 * h[j]))
+    jac = np.column_stack(cols + [base.ravel(), np.ones(base.size)])
+    norm = np.linalg.norm(jac, axis=0)
+    norm[norm == 0] = 1
+    jn = jac / norm
+    f_min = joint.residual(est.ravel())
+    free = joint.obs - joint.obs.mean()
+    sigma2 = f_min * float((free * free).sum()) / max(base.size - jac.shape[1], 1)
+    cov = sigma2 * np.linalg.pinv(jn.T @ jn) / np.outer(norm, norm)
+    return np.sqrt(np.abs(np.diag(cov)[:4 * n])).reshape(n, 4)
 
 
 def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
@@ -247,9 +291,10 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
     live = [i for i in cluster if est.get(i) is not None and fits[i].status != "failed"]
     if st.polish and 2 <= len(live) <= joint_max:
         tj = time.perf_counter()
-        joint = _joint_polish(img, system, boxes, live, est, coupling, st, u, min(60 * len(live), 600))
-        if joint is not None:
-            for i, q in zip(live, joint):
+        joint = _Joint(img, system, boxes, live, coupling, st, u)
+        polished = _joint_polish(joint, np.array([est[i] for i in live], dtype=float), min(60 * len(live), 600))
+        if polished is not None:
+            for i, q in zip(live, polished):
                 est[i] = q
             for i in live:
                 # mismatches and status at the joint result, each with the others in place
@@ -258,6 +303,16 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 prob.evals = old.evaluations
                 fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
                 coupling[i] = prob.coupling(est[i])
+        try:
+            spread = _joint_spread(_Joint(img, system, boxes, live, coupling, st, u),
+                                   np.array([est[i] for i in live], dtype=float))
+        except np.linalg.LinAlgError:
+            spread = None
+        if spread is not None:
+            for i, row in zip(live, spread):
+                # the larger of the two: the one-at-a-time estimate carries the fringe-branch spread
+                fits[i].uncertainty = {k: float(np.fmax(fits[i].uncertainty.get(k, np.nan), v))
+                                       for k, v in zip("xyzd", row)}
     return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
 
 

@@ -98,6 +98,24 @@ def test_bad_workers(workers):
         ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], workers=workers)
 
 
+def test_joint_spread_of_one_particle_is_the_single_particle_curvature():
+    from ipicl.fit import _fisher_covariance, _fringe_period
+    from ipicl.frame import _Joint, _joint_spread
+
+    system = presets.bubble_tank()
+    shape = (200, 200)
+    truth = ipicl.Particles(*system.from_pixels(100.0, 98.0, 4e-3, shape), 4e-3, 110e-6)
+    rng = np.random.default_rng(4)
+    img = synth.add_noise(ipicl.render(system, truth, shape, backend="numpy"), rng, var=0.01)
+    box = true_boxes(system, truth, shape)[0]
+    st = FitSettings()
+    p = np.array([truth.x[0], truth.y[0], truth.z[0], truth.d[0]])
+    prob = _Problem(img, system, box, 1.0, st)
+    single = np.sqrt(np.diag(_fisher_covariance(prob, p, prob.p_residual(p), _fringe_period(system, p[3]))))
+    joint = _joint_spread(_Joint(img, system, [box], [0], {0: 1.0 + 0j}, st, 1.0), p[None])
+    assert np.allclose(joint[0], single, rtol=1e-6)
+
+
 def test_five_particle_overlapping_frame():
     system = presets.bubble_tank()
     shape = (220, 260)
