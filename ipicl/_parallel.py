@@ -25,11 +25,15 @@ def single_threaded_children():
 
 @contextlib.contextmanager
 def process_pool(workers, initializer=None, initargs=()):
-    """A ``ProcessPoolExecutor`` of ``workers`` spawned, single-threaded processes, shut down on exit."""
+    """A ``ProcessPoolExecutor`` of ``workers`` spawned, single-threaded processes, shut down on exit.
+
+    The pool starts its processes as work is submitted, so the one-thread environment holds for
+    the whole ``with`` block, not only while the pool is made.
+    """
     with single_threaded_children():
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=initializer, initargs=initargs)
-    try:
-        yield pool
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        try:
+            yield pool
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)

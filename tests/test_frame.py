@@ -192,3 +192,21 @@ def test_bad_amplitude_range():
     img = np.random.default_rng(0).random((60, 60))
     with pytest.raises(ValueError, match="amplitude_range"):
         ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], amplitude_range=(2.0, 5.0))
+
+
+def _blas_threads(_):
+    import os
+
+    return os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_worker_processes_start_single_threaded(monkeypatch):
+    from ipicl._parallel import process_pool
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    with process_pool(2) as pool:
+        # processes start at submit time: the environment must still hold then
+        assert set(pool.map(_blas_threads, range(4))) == {"1"}
+    import os
+
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
