@@ -4,7 +4,6 @@ Run ``ipicl --help`` or ``ipicl SUBCOMMAND --help``.
 """
 
 import argparse
-import os
 import sys
 import time
 from importlib import resources
@@ -143,7 +142,7 @@ def _demo_fit(args):
         found = list(range(len(truth)))
         print(f"boxes: the TRUE boxes with uniform +-1 px errors ({'--true-boxes' if args.true_boxes else 'nothing detected'})")
     sweeps = 1 if args.fast else 2
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    workers = args.workers
     res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, workers=workers, **settings)
     print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s (sweeps={sweeps}, polish={settings['polish']}, "
           f"{len(res.clusters)} overlap clusters on {min(workers, len(res.clusters))} processes)")
@@ -503,8 +502,9 @@ examples:
     p.add_argument("--fast", action="store_true", help="fit without polish, one sweep")
     p.add_argument("--true-boxes", action="store_true",
                    help="fit from the true boxes with +-1 px errors instead of the detector's")
-    p.add_argument("--workers", type=int, metavar="N", default=None,
-                   help="local processes the frame's overlap clusters are shared out to (default: CPU count)")
+    p.add_argument("--workers", type=int, metavar="N", default=1,
+                   help="local processes the frame's overlap clusters are shared out to (default 1: this "
+                        "frame is too small for the ~1 s a worker needs to start and fill its caches)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("system", help="optical system files", description="Inspect optical system files.",

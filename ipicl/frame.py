@@ -356,8 +356,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         parameters (0: none). The cost grows with the square of the cluster size.
     workers : int
         Local processes the overlap clusters are shared out to (1: this process). Clusters are
-        independent, so the result is the same; each worker is a fresh single-threaded process
-        (about half a second to start) that opens its own OpenCL context. For a batch of frames,
+        independent, so the result is the same, bit for bit where this process also runs one
+        BLAS thread (a multi-threaded BLAS rounds differently, which moves optimiser paths by
+        round-off). Each worker is a fresh single-threaded process (about a second to start and
+        fill its caches) that opens its own OpenCL context. For a batch of frames,
         running frames in parallel (``ipicl fit``, :func:`ipicl.fit_frames`) keeps more cores busy;
         this is for the wall time of one frame. As with any spawned process pool, a script that
         calls this must keep its main code under ``if __name__ == "__main__":``.
