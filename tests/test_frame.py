@@ -4,6 +4,7 @@ import pytest
 import ipicl
 from ipicl import presets, synth
 from ipicl.fit import FitSettings, _Problem, piston_phase, snippet_window
+from ipicl._parallel import process_pool
 from ipicl.frame import _background, overlap_clusters
 
 
@@ -71,6 +72,10 @@ def test_cluster_splitting_is_exact():
         assert np.array_equal(getattr(split.particles, name), getattr(joint.particles, name))
 
 
+def _fit_frame(img, system, boxes, kw):
+    return ipicl.fit_frame(img, system, boxes, **kw)
+
+
 def test_clusters_in_worker_processes_give_the_same_answer():
     system = presets.bubble_tank()
     shape = (160, 420)
@@ -80,7 +85,10 @@ def test_clusters_in_worker_processes_give_the_same_answer():
     img = ipicl.render(system, truth, shape, backend="numpy")
     boxes = true_boxes(system, truth, shape, np.random.default_rng(3), err=0.8)
     kw = dict(polish=False, ensemble=0, sweeps=2, backend="numpy")
-    here = ipicl.fit_frame(img, system, boxes, **kw)
+    # the one-process reference runs in a single-threaded process like the workers: a
+    # multi-threaded BLAS here would round differently and move the optimiser's path
+    with process_pool(1) as pool:
+        here = pool.submit(_fit_frame, img, system, boxes, kw).result()
     pooled = ipicl.fit_frame(img, system, boxes, workers=2, **kw)
     assert pooled.clusters == here.clusters == [[0, 1], [2]]
     for name in "xyzd":
@@ -201,8 +209,6 @@ def _blas_threads(_):
 
 
 def test_worker_processes_start_single_threaded(monkeypatch):
-    from ipicl._parallel import process_pool
-
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     with process_pool(2) as pool:
         # processes start at submit time: the environment must still hold then
