@@ -365,7 +365,7 @@ class _Problem:
 
     @staticmethod
     def _lstsq(cols, target):
-        """Least-squares coefficients of centred ``cols`` (K, P) for the centred ``target`` (P,)."""
+        """Least-squares coefficients of ``cols`` (K, P), centred here, for the centred ``target`` (P,)."""
         cols = cols - cols.mean(axis=1, keepdims=True)
         gram = cols @ cols.T
         scale = np.sqrt(np.diag(gram))
@@ -633,30 +633,54 @@ def _polish(prob, st, p2):
     return best_p, best_f, width
 
 
-def _fisher_covariance(prob, p, f_min, period):
-    """Covariance (4, 4) of (x, y, z, d) from the residual's Gauss-Newton curvature at ``p``.
+def _gauss_newton_covariance(image, p, steps, obs, f_min):
+    """Covariance of the parameters ``p`` from the residual's Gauss-Newton curvature.
 
-    The model is ``a * I(p) + b``: gain and offset enter the Jacobian as two more columns, so
-    their correlation with the parameters is accounted for. The pixel variance is the residual's
-    own (model error on real frames inflates it, which is the conservative side).
+    The model is ``a * image(p) + b``: gain and offset enter the Jacobian (central differences
+    with ``steps``) as two more columns, so their correlation with the parameters is accounted
+    for. The pixel variance is the residual's own, ``f_min`` times the snippet's total variance
+    over the degrees of freedom (model error on real frames inflates it: the conservative side).
+
+    Parameters
+    ----------
+    image : callable
+        ``image(q)`` -> model snippet of shape (M, N) for parameters ``q`` of shape (K,).
+    p : ndarray of shape (K,)
+        Parameters at the best fit (SI units: m).
+    steps : ndarray of shape (K,)
+        Central-difference steps (m).
+    obs : ndarray of shape (M, N)
+        Observed snippet.
+    f_min : float
+        ``mismatch.residual_mismatch`` at ``p``.
+
+    Returns
+    -------
+    ndarray of shape (K, K)
+        Covariance (m^2).
     """
-    base = prob._render(p, "intensity")
-    a, _ = mismatch.fit_gain_offset(base[None], prob.obs)
-    span = prob.upper - prob.lower
-    h = np.r_[1e-3 * span[:3], (period or 1e-6) / 20]
+    base = image(p)
+    a, _ = mismatch.fit_gain_offset(base[None], obs)
     cols = []
-    for i in range(4):
-        dp = np.zeros(4)
-        dp[i] = h[i]
-        cols.append(a[0] * (prob._render(p + dp, "intensity") - prob._render(p - dp, "intensity")).ravel() / (2 * h[i]))
+    for i in range(p.size):
+        dp = np.zeros(p.size)
+        dp[i] = steps[i]
+        cols.append(a[0] * (image(p + dp) - image(p - dp)).ravel() / (2 * steps[i]))
     jac = np.column_stack(cols + [base.ravel(), np.ones(base.size)])
     norm = np.linalg.norm(jac, axis=0)
     norm[norm == 0] = 1
     jn = jac / norm
-    free = prob.obs - prob.obs.mean()
-    sigma2 = f_min * float((free * free).sum()) / max(base.size - 6, 1)
+    free = obs - obs.mean()
+    sigma2 = f_min * float((free * free).sum()) / max(base.size - jac.shape[1], 1)
     cov = sigma2 * np.linalg.pinv(jn.T @ jn) / np.outer(norm, norm)
-    return cov[:4, :4]
+    return cov[:p.size, :p.size]
+
+
+def _fisher_covariance(prob, p, f_min, period):
+    """Covariance (4, 4) of (x, y, z, d) of one particle (:func:`_gauss_newton_covariance`)."""
+    span = prob.upper - prob.lower
+    steps = np.r_[1e-3 * span[:3], (period or 1e-6) / 20]
+    return _gauss_newton_covariance(lambda q: prob._render(q, "intensity"), p, steps, prob.obs, f_min)
 
 
 def _polish_residual(prob, st, p2, alternatives=()):

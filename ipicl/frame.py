@@ -25,7 +25,7 @@ import numpy as np
 from . import mismatch
 from ._parallel import process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _minimise, _solve,
-                  piston_phase, snippet_window)
+                  _gauss_newton_covariance, piston_phase, snippet_window)
 from .render import footprints, render
 from .scene import Emitters, Particles
 
@@ -219,31 +219,16 @@ def _joint_polish(joint, start, budget):
 def _joint_spread(joint, est):
     """Standard deviations (N, 4) of the cluster's (x, y, z, d) from the joint Gauss-Newton curvature.
 
-    As ``fit._fisher_covariance`` for one particle, but over all 4N parameters of the cluster's
+    As for one particle (``fit._fisher_covariance``), but over all 4N parameters of the cluster's
     window with one gain and offset: a particle's marginal variance then includes its
     correlation with its neighbours' parameters, which the one-at-a-time fit holds fixed.
     """
-    base = joint.image(est.ravel())
-    a, _ = mismatch.fit_gain_offset(base[None], joint.obs)
-    span = (joint.upper - joint.lower).ravel()
     n = est.shape[0]
-    h = np.empty(4 * n)
-    h.reshape(n, 4)[:, :3] = 1e-3 * span.reshape(n, 4)[:, :3]
-    h.reshape(n, 4)[:, 3] = [(_fringe_period(joint.system, d) or 1e-6) / 20 for d in est[:, 3]]
-    cols = []
-    for j in range(4 * n):
-        dv = np.zeros(4 * n)
-        dv[j] = h[j]
-        cols.append(a[0] * (joint.image(est.ravel() + dv) - joint.image(est.ravel() - dv)).ravel() / (2 * h[j]))
-    jac = np.column_stack(cols + [base.ravel(), np.ones(base.size)])
-    norm = np.linalg.norm(jac, axis=0)
-    norm[norm == 0] = 1
-    jn = jac / norm
-    f_min = joint.residual(est.ravel())
-    free = joint.obs - joint.obs.mean()
-    sigma2 = f_min * float((free * free).sum()) / max(base.size - jac.shape[1], 1)
-    cov = sigma2 * np.linalg.pinv(jn.T @ jn) / np.outer(norm, norm)
-    return np.sqrt(np.abs(np.diag(cov)[:4 * n])).reshape(n, 4)
+    steps = np.empty((n, 4))
+    steps[:, :3] = 1e-3 * (joint.upper - joint.lower)[:, :3]
+    steps[:, 3] = [(_fringe_period(joint.system, d) or 1e-6) / 20 for d in est[:, 3]]
+    cov = _gauss_newton_covariance(joint.image, est.ravel(), steps.ravel(), joint.obs, joint.residual(est.ravel()))
+    return np.sqrt(np.abs(np.diag(cov))).reshape(n, 4)
 
 
 def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
@@ -303,9 +288,10 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 prob.evals = old.evaluations
                 fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
                 coupling[i] = prob.coupling(est[i])
+        # the couplings were refitted at the joint result
+        joint.beta = [coupling[i] for i in live]
         try:
-            spread = _joint_spread(_Joint(img, system, boxes, live, coupling, st, u),
-                                   np.array([est[i] for i in live], dtype=float))
+            spread = _joint_spread(joint, np.array([est[i] for i in live], dtype=float))
         except np.linalg.LinAlgError:
             spread = None
         if spread is not None:
