@@ -151,10 +151,11 @@ def main():
         "| method | x (um) | y (um) | z (um) | d (um) | d outliers | s / frame | paper |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
+    # |error| (um) per particle and method, the rows of every table below
+    errs = {label: np.abs(np.concatenate([f[label][0] for f in frames]) - truth) * 1e6 for label in labels}
     meds = {}
     for label in labels:
-        est = np.concatenate([f[label][0] for f in frames])
-        err = np.abs(est - truth) * 1e6
+        err = errs[label]
         med = np.nanmedian(err, axis=0)
         meds[label] = med
         outliers = int(np.sum(~(err[:, 3] <= 10)))
@@ -168,8 +169,7 @@ def main():
     lines += ["", "By reported status (a particle's status is all a user sees of its reliability):", "",
               "| method | status | n | d outliers | median d (um) | median z (um) |", "| --- | --- | ---: | ---: | ---: | ---: |"]
     for label in labels[1:]:
-        est = np.concatenate([f[label][0] for f in frames])
-        err = np.abs(est - truth) * 1e6
+        err = errs[label]
         status = np.array([s for f in frames for s in f["status"][label]])
         for name in sorted(set(status)):
             sel = status == name
@@ -179,16 +179,15 @@ def main():
               "Gaussian standard deviation), isolated (IoA 0) and overlapped:", "",
               "| method | particles | x | y | z | d |", "| --- | --- | ---: | ---: | ---: | ---: |"]
     for label in labels[1:]:
-        err = np.abs(np.concatenate([f[label][0] for f in frames]) - truth)
-        unc = np.concatenate([f["uncertainty"][label] for f in frames])
+        err = errs[label]
+        unc = np.concatenate([f["uncertainty"][label] for f in frames]) * 1e6
         for name, sel in (("isolated", ioa == 0), ("overlapped", ioa > 0)):
             ok = sel & np.isfinite(unc).all(axis=1)
             if ok.any():
                 c = (err[ok] <= 2 * unc[ok]).mean(axis=0)
                 lines.append(f"| {label} | {name} ({ok.sum()}) | {c[0]:.2f} | {c[1]:.2f} | {c[2]:.2f} | {c[3]:.2f} |")
     lines += ["", "Median |d error| (um) against cumulative IoA (fig. 18):", "", "| IoA | n | FFT+BB | InvP +-1 px |", "| --- | ---: | ---: | ---: |"]
-    fft_d = np.abs(np.concatenate([f[labels[0]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
-    inv_d = np.abs(np.concatenate([f[labels[1]][0] for f in frames])[:, 3] - truth[:, 3]) * 1e6
+    fft_d, inv_d = errs[labels[0]][:, 3], errs[labels[1]][:, 3]
     for lo, hi in ((0, 1e-9), (1e-9, 0.1), (0.1, 0.3), (0.3, 0.6), (0.6, 1.01)):
         sel = (ioa >= lo) & (ioa < hi)
         if sel.any():
