@@ -590,7 +590,7 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         # with its neighbours' fringes still carries that direction inside its disc. Not in
         # a noisy frame: there it let in a bubble's weaker glare disc, which has the same
         # fringes (one more false box on the synthetic demo frames).
-        grad = (ndi.sobel(smooth, 1), ndi.sobel(smooth, 0))
+        grad = None if noisy else (ndi.sobel(smooth, 1), ndi.sobel(smooth, 0))
         across = None if noisy else _fringe_direction(grad, boxes[:n_first])
 
         def passes(b):
