@@ -142,10 +142,9 @@ def _demo_fit(args):
         found = list(range(len(truth)))
         print(f"boxes: the TRUE boxes with uniform +-1 px errors ({'--true-boxes' if args.true_boxes else 'nothing detected'})")
     sweeps = 1 if args.fast else 2
-    workers = args.workers
-    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, workers=workers, **settings)
+    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=u, sweeps=sweeps, workers=args.workers, **settings)
     print(f"fit: {len(boxes)} particles in {res.seconds:.1f} s (sweeps={sweeps}, polish={settings['polish']}, "
-          f"{len(res.clusters)} overlap clusters on {min(workers, len(res.clusters))} processes)")
+          f"{len(res.clusters)} overlap clusters on {min(args.workers, len(res.clusters))} processes)")
     print(f"{'id':>3} {'d true':>8} {'d fit':>8} {'err':>7}   {'z true':>7} {'z fit':>7} {'err':>7}  status")
     print(f"{'':>3} {'(um)':>8} {'(um)':>8} {'(um)':>7}   {'(mm)':>7} {'(mm)':>7} {'(um)':>7}")
     p = res.particles
