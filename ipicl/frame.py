@@ -13,8 +13,10 @@ The paper optimises all 4N parameters of a frame at once. Here:
   basins screened again (the background changed); further sweeps run only the final stage, a
   Gauss-Seidel polish of the cluster.
 * **Joint polish.** Last, a cluster of up to ``joint_max`` particles is refined on all its 4N
-  parameters at once (least-squares residual of the cluster's window, each d held to its fringe
-  branch): one-at-a-time sweeps stop where two overlapping particles would have to move together.
+  parameters and the phases of its couplings at once, by Levenberg-Marquardt on the residual of
+  the cluster's window (each d held to its fringe branch), and each particle's neighbouring
+  fringe branches are tried again with its neighbours in place: one-at-a-time sweeps stop where
+  two overlapping particles would have to move together.
 """
 
 from dataclasses import dataclass
@@ -24,7 +26,7 @@ import numpy as np
 
 from . import mismatch
 from ._parallel import process_pool
-from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _minimise, _solve,
+from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _solve,
                   _gauss_newton_covariance, piston_phase, snippet_window)
 from .render import footprints, render
 from .scene import Emitters, Particles
@@ -198,22 +200,167 @@ class _Joint:
         return mismatch.residual_mismatch(self.image(v), self.obs)
 
 
-def _joint_polish(joint, start, budget):
-    """Refine all particles of a cluster together on the residual of their common window.
-
-    Returns the new estimates (rows of x, y, z, d) or None when the joint fit does not lower
-    the residual.
-    """
+def _branch_bounds(joint, est):
+    """The cluster's bounds (N, 4), each d held within a third of a fringe period of its estimate."""
     lower, upper = joint.lower.copy(), joint.upper.copy()
-    for k, d in enumerate(start[:, 3]):
-        # each d stays on its fringe branch: the sweeps chose the branch
+    for k, d in enumerate(est[:, 3]):
         per = _fringe_period(joint.system, d) or 1e-6
         lower[k, 3], upper[k, 3] = max(lower[k, 3], d - per / 3), min(upper[k, 3], d + per / 3)
-    start = np.clip(start, lower, upper)
-    f0 = joint.residual(start.ravel())
-    st = joint.st
-    v, f = _minimise(joint.residual, start.ravel(), lower.ravel(), upper.ravel(), st.local_algorithm, budget, st.xtol)
-    return v.reshape(-1, 4) if f < f0 else None
+    return lower, upper
+
+
+def _joint_lm(joint, start, beta, iterations=15, move=None):
+    """Levenberg-Marquardt on the cluster's window: all 4N parameters and the N coupling phases.
+
+    The residual ``obs - a |sum_k beta_k f_k|^2 - b`` is a smooth least-squares problem in the
+    particles' parameters, the phases of their couplings ``beta_k`` and the gain and offset, so a
+    Gauss-Newton step moves overlapping particles together where one-at-a-time searches and a
+    derivative-free search on 4N parameters stall. The Jacobian of a particle's parameter needs
+    only that particle's field (central differences); a phase's column is analytic. Each d stays
+    on its fringe branch (``_branch_bounds``); steps are projected onto the bounds.
+
+    Parameters
+    ----------
+    joint : _Joint
+    start : ndarray of shape (N, 4)
+        Estimates (x, y, z, d) (m) to start from.
+    beta : ndarray of shape (N,), complex
+        Couplings to start from; their amplitudes are held, their phases fitted.
+    iterations : int
+        Most Jacobians computed.
+    move : sequence of int, optional
+        The particles whose parameters are fitted (all by default); the phases all are.
+
+    Returns
+    -------
+    (estimates (N, 4), couplings (N,) complex, residual ``mismatch.residual_mismatch``) at the
+    best point seen: the start where nothing lowered the residual.
+    """
+    system, st = joint.system, joint.st
+    kw = dict(window=joint.window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
+    modulus = st.observable == "modulus"
+    obs = joint.obs.ravel()
+    total = float(((obs - obs.mean()) ** 2).sum())
+    start = np.asarray(start, float)
+    n = start.shape[0]
+    lower, upper = _branch_bounds(joint, start)
+    span = upper - lower
+    steps = np.empty((n, 4))
+    steps[:, :3] = 1e-3 * np.where(span[:, :3] > 0, span[:, :3], 1e-6)
+    steps[:, 3] = [(_fringe_period(system, d) or 1e-6) / 20 for d in start[:, 3]]
+    beta = np.asarray(beta, complex)
+    amp = np.abs(beta)
+    move = list(range(n)) if move is None else list(move)
+
+    def field(row):
+        x, y, z, d = row
+        f = render(system, Particles(x, y, z, d), joint.shape, mode="field", **kw).ravel()
+        f *= np.exp(-1j * piston_phase(system, x, z))
+        return f
+
+    def evaluate(p, psi, fields=None):
+        fields = np.array([field(row) for row in p]) if fields is None else fields
+        c = amp * np.exp(1j * psi)
+        tot = c @ fields
+        sim = tot.real ** 2 + tot.imag ** 2
+        if modulus:
+            sim = np.sqrt(sim)
+        a, b = mismatch.fit_gain_offset(sim[None], obs)
+        r = obs - a[0] * sim - b[0]
+        return float(r @ r), dict(fields=fields, c=c, tot=tot, sim=sim, a=float(a[0]), r=r)
+
+    p = np.clip(start, lower, upper)
+    psi = np.angle(beta)
+    rss, cur = evaluate(p, psi)
+    rss0 = rss
+    lam = 1e-3
+    for _ in range(int(iterations)):
+        conj_tot = np.conj(cur["tot"])
+        scale = 0.5 / np.maximum(cur["sim"], 1e-12) if modulus else 1.0
+        cols = []
+        for k in move:
+            for j in range(4):
+                dp = np.zeros(4)
+                dp[j] = steps[k, j]
+                dfield = (field(p[k] + dp) - field(p[k] - dp)) / (2 * steps[k, j])
+                cols.append(2 * (conj_tot * cur["c"][k] * dfield).real * scale)
+        for k in range(n):
+            cols.append(2 * (conj_tot * 1j * cur["c"][k] * cur["fields"][k]).real * scale)
+        jac = np.column_stack([cur["a"] * np.array(cols).T, cur["sim"], np.ones(obs.size)])
+        norm = np.linalg.norm(jac, axis=0)
+        norm[norm == 0] = 1.0
+        jn = jac / norm
+        g = jn.T @ cur["r"]
+        h = jn.T @ jn
+        improved = False
+        while lam < 1e8:
+            try:
+                delta = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), g) / norm
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            p_new = p.copy()
+            p_new[move] = np.clip(p[move] + delta[:4 * len(move)].reshape(-1, 4), lower[move], upper[move])
+            psi_new = psi + delta[4 * len(move):4 * len(move) + n]
+            rss_new, new = evaluate(p_new, psi_new)
+            if rss_new < rss:
+                gain = (rss - rss_new) / max(rss, 1e-300)
+                p, psi, rss, cur = p_new, psi_new, rss_new, new
+                lam = max(lam / 3, 1e-9)
+                improved = True
+                break
+            lam *= 4
+        if not improved or gain < 1e-9:
+            break
+    if rss >= rss0:
+        return start, beta, rss0 / total if total else 1.0
+    return p, amp * np.exp(1j * psi), rss / total if total else 1.0
+
+
+def _valley_z(system, z, d, d_new, lo, hi):
+    """The z (m) in [lo, hi] where ``d_new`` keeps the fringe frequency of (z, d): d ~ |B_tot(z)|."""
+    b0 = abs(float(system.b_tot(z)))
+    h = 1e-6
+    slope = (abs(float(system.b_tot(z + h))) - abs(float(system.b_tot(z - h)))) / (2 * h)
+    if slope == 0 or b0 == 0:
+        return z
+    return float(np.clip(z + b0 * (d_new / d - 1) / slope, lo, hi))
+
+
+def _joint_branches(joint, start, beta, hops=3):
+    """Joint Levenberg-Marquardt fit of a cluster, then each particle's neighbouring fringe branches.
+
+    One-at-a-time sweeps pick a particle's branch (d +- k periods, z along the valley of constant
+    fringe frequency) with its neighbours where they then were; with the neighbours refined
+    together (:func:`_joint_lm`) the choice is made again: each particle in turn tries the next
+    branch on each side (its own parameters and all phases refitted), walking on while that lowers
+    the residual of the cluster's window, up to ``hops`` branches; a final joint fit follows any
+    change.
+
+    Returns (estimates (N, 4), couplings (N,), residual).
+    """
+    system = joint.system
+    p, beta, f = _joint_lm(joint, start, beta)
+    changed = False
+    for k in range(p.shape[0]):
+        per = _fringe_period(system, p[k, 3])
+        if not per:
+            continue
+        for sgn in (-1.0, 1.0):
+            for _ in range(int(hops)):
+                d_new = p[k, 3] + sgn * per
+                if not joint.lower[k, 3] <= d_new <= joint.upper[k, 3]:
+                    break
+                q = p.copy()
+                q[k, 2] = _valley_z(system, p[k, 2], p[k, 3], d_new, joint.lower[k, 2], joint.upper[k, 2])
+                q[k, 3] = d_new
+                q, b_q, f_q = _joint_lm(joint, q, beta, iterations=5, move=[k])
+                if not f_q < f:
+                    break
+                p, beta, f, changed = q, b_q, f_q, True
+    if changed:
+        p, beta, f = _joint_lm(joint, p, beta)
+    return p, beta, f
 
 
 def _joint_spread(joint, est):
@@ -277,10 +424,12 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
     if st.polish and 2 <= len(live) <= joint_max:
         tj = time.perf_counter()
         joint = _Joint(img, system, boxes, live, coupling, st, u)
-        polished = _joint_polish(joint, np.array([est[i] for i in live], dtype=float), min(60 * len(live), 600))
-        if polished is not None:
-            for i, q in zip(live, polished):
-                est[i] = q
+        start = np.array([est[i] for i in live], dtype=float)
+        f_start = joint.residual(start.ravel())
+        polished, beta, f_joint = _joint_branches(joint, start, joint.beta)
+        if f_joint < f_start:
+            for k, i in enumerate(live):
+                est[i], coupling[i] = polished[k], beta[k]
             for i in live:
                 # mismatches and status at the joint result, each with the others in place
                 old = fits[i]
