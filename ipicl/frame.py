@@ -184,6 +184,11 @@ class _Joint:
         self.upper = np.array([p.upper for p in probs])
         self.beta = [coupling[i] for i in cluster]
         self.system, self.st, self.shape = system, st, img.shape
+        # which particles' box discs (grown by the clustering margin) touch which
+        xy = np.array([[boxes[i].x_px, boxes[i].y_px] for i in cluster])
+        r = np.array([0.5 * boxes[i].d_px + u + 4.0 for i in cluster])
+        touch = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) < r[:, None] + r[None]
+        self.neighbours = [list(np.nonzero(row)[0]) for row in touch]
 
     def image(self, v):
         """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4))."""
@@ -327,38 +332,40 @@ def _valley_z(system, z, d, d_new, lo, hi):
     return float(np.clip(z + b0 * (d_new / d - 1) / slope, lo, hi))
 
 
-def _joint_branches(joint, start, beta, hops=3):
+def _joint_branches(joint, start, beta, hops=3, rounds=2):
     """Joint Levenberg-Marquardt fit of a cluster, then each particle's neighbouring fringe branches.
 
     One-at-a-time sweeps pick a particle's branch (d +- k periods, z along the valley of constant
     fringe frequency) with its neighbours where they then were; with the neighbours refined
     together (:func:`_joint_lm`) the choice is made again: each particle in turn tries the next
-    branch on each side (its own parameters and all phases refitted), walking on while that lowers
-    the residual of the cluster's window, up to ``hops`` branches; a final joint fit follows any
-    change.
+    branch on each side, its own and its overlapping neighbours' parameters refitted (a neighbour
+    may have leant towards the wrong branch), walking on while that lowers the residual of the cluster's window, up to ``hops``
+    branches; the round repeats, up to ``rounds`` times, while a branch changed.
 
     Returns (estimates (N, 4), couplings (N,), residual).
     """
     system = joint.system
     p, beta, f = _joint_lm(joint, start, beta)
-    changed = False
-    for k in range(p.shape[0]):
-        per = _fringe_period(system, p[k, 3])
-        if not per:
-            continue
-        for sgn in (-1.0, 1.0):
-            for _ in range(int(hops)):
-                d_new = p[k, 3] + sgn * per
-                if not joint.lower[k, 3] <= d_new <= joint.upper[k, 3]:
-                    break
-                q = p.copy()
-                q[k, 2] = _valley_z(system, p[k, 2], p[k, 3], d_new, joint.lower[k, 2], joint.upper[k, 2])
-                q[k, 3] = d_new
-                q, b_q, f_q = _joint_lm(joint, q, beta, iterations=5, move=[k])
-                if not f_q < f:
-                    break
-                p, beta, f, changed = q, b_q, f_q, True
-    if changed:
+    for _ in range(int(rounds)):
+        changed = False
+        for k in range(p.shape[0]):
+            per = _fringe_period(system, p[k, 3])
+            if not per:
+                continue
+            for sgn in (-1.0, 1.0):
+                for _ in range(int(hops)):
+                    d_new = p[k, 3] + sgn * per
+                    if not joint.lower[k, 3] <= d_new <= joint.upper[k, 3]:
+                        break
+                    q = p.copy()
+                    q[k, 2] = _valley_z(system, p[k, 2], p[k, 3], d_new, joint.lower[k, 2], joint.upper[k, 2])
+                    q[k, 3] = d_new
+                    q, b_q, f_q = _joint_lm(joint, q, beta, iterations=5, move=joint.neighbours[k])
+                    if not f_q < f:
+                        break
+                    p, beta, f, changed = q, b_q, f_q, True
+        if not changed:
+            break
         p, beta, f = _joint_lm(joint, p, beta)
     return p, beta, f
 

@@ -216,3 +216,77 @@ def test_worker_processes_start_single_threaded(monkeypatch):
     import os
 
     assert "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def _overlapping_pair():
+    system = presets.bubble_tank()
+    shape = (200, 240)
+    x0, y0 = system.from_pixels(105.0, 100.0, 4e-3, shape)
+    x1, y1 = system.from_pixels(140.0, 108.0, 4.5e-3, shape)
+    truth = ipicl.Particles([float(x0), float(x1)], [float(y0), float(y1)], [4e-3, 4.5e-3], [120e-6, 80e-6])
+    img = ipicl.render(system, truth, shape, backend="numpy")
+    boxes = true_boxes(system, truth, shape)
+    assert synth.cumulative_ioa(system, truth, shape).min() > 0.1  # the PIs really overlap
+    return system, shape, truth, img, boxes
+
+
+def test_joint_lm_recovers_a_noise_free_overlapping_pair():
+    from ipicl.fit import _fringe_period
+    from ipicl.frame import _Joint, _joint_lm
+
+    system, shape, truth, img, boxes = _overlapping_pair()
+    st = FitSettings()
+    t = np.c_[truth.x, truth.y, truth.z, truth.d]
+    pistons = piston_phase(system, truth.x, truth.z)
+    joint = _Joint(img, system, boxes, [0, 1], {0: 1.0 + 0j, 1: 1.0 + 0j}, st, 1.0)
+    px = system.object_pixel_size
+    # off by 0.4 px, 15 um in z, a fifth of a fringe period in d, and 1 rad in the phases
+    start = t + np.array([[0.4 * px, -0.3 * px, 15e-6, 0.2 * _fringe_period(system, t[0, 3])],
+                          [-0.3 * px, 0.4 * px, -15e-6, -0.2 * _fringe_period(system, t[1, 3])]])
+    beta = np.exp(1j * (pistons + np.array([1.0, -1.0])))
+    f_start = mismatch_of(joint, start, beta)
+    est, beta_fit, f = _joint_lm(joint, start, beta, iterations=30)
+    assert f < 1e-3 * f_start
+    assert np.all(np.abs(est[:, :2] - t[:, :2]) < 0.02 * px)
+    assert np.all(np.abs(est[:, 2] - t[:, 2]) < 0.5e-6)
+    assert np.all(np.abs(est[:, 3] - t[:, 3]) < 5e-9)
+    # only the relative phase of the two fields is seen
+    rel = np.angle(beta_fit[1] / beta_fit[0]) - (pistons[1] - pistons[0])
+    assert abs(np.angle(np.exp(1j * rel))) < 0.02
+
+
+def mismatch_of(joint, est, beta):
+    joint.beta = list(beta)
+    return joint.residual(np.asarray(est).ravel())
+
+
+def test_joint_branch_hops_find_the_fringe_branch():
+    from ipicl.fit import _fringe_period
+    from ipicl.frame import _Joint, _joint_branches, _valley_z
+
+    system, shape, truth, img, boxes = _overlapping_pair()
+    st = FitSettings()
+    t = np.c_[truth.x, truth.y, truth.z, truth.d]
+    joint = _Joint(img, system, boxes, [0, 1], {0: 1.0 + 0j, 1: 1.0 + 0j}, st, 1.0)
+    beta = np.exp(1j * piston_phase(system, truth.x, truth.z))
+    start = t.copy()
+    # particle 0 two fringe branches off, along the valley of constant fringe frequency, where
+    # the local fit on its branch is stuck
+    d_off = t[0, 3] + 2 * _fringe_period(system, t[0, 3])
+    start[0, 2] = _valley_z(system, t[0, 2], t[0, 3], d_off, joint.lower[0, 2], joint.upper[0, 2])
+    start[0, 3] = d_off
+    est, _, f = _joint_branches(joint, start, beta)
+    assert np.all(np.abs(est[:, 3] - t[:, 3]) < 0.02e-6)
+    assert np.all(np.abs(est[:, 2] - t[:, 2]) < 1e-6)
+    assert f < 1e-6
+
+
+def test_valley_z_keeps_the_fringe_frequency():
+    from ipicl.frame import _valley_z
+
+    system = presets.bubble_tank()
+    z, d = 4e-3, 100e-6
+    z_new = _valley_z(system, z, d, 101e-6, 1e-3, 8e-3)
+    ratio = abs(float(system.b_tot(z_new))) / abs(float(system.b_tot(z)))
+    assert z_new != z
+    assert abs(ratio - 1.01) < 1e-4
