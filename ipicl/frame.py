@@ -434,16 +434,44 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
         start = np.array([est[i] for i in live], dtype=float)
         f_start = joint.residual(start.ravel())
         polished, beta, f_joint = _joint_branches(joint, start, joint.beta)
-        if f_joint < f_start:
+
+        def adopt(values, betas, t_start):
             for k, i in enumerate(live):
-                est[i], coupling[i] = polished[k], beta[k]
+                est[i], coupling[i] = values[k], betas[k]
             for i in live:
                 # mismatches and status at the joint result, each with the others in place
                 old = fits[i]
                 prob = problem(i)
                 prob.evals = old.evaluations
-                fits[i] = _finish(prob, st, tj - old.seconds, old.initial, est[i], old.uncertainty)
+                fits[i] = _finish(prob, st, t_start - old.seconds, old.initial, est[i], old.uncertainty)
                 coupling[i] = prob.coupling(est[i])
+
+        if f_joint < f_start:
+            adopt(polished, beta, tj)
+        # a particle the joint fit leaves doubtful may sit in a wrong diameter basin, chosen in the
+        # sweeps while its neighbours were still off: its basins are screened again with them in
+        # place, and the result kept where the cluster's residual drops
+        doubtful = [i for i in live if fits[i].status in ("at_bound", "low_signal", "poor_fit")]
+        if doubtful:
+            tr = time.perf_counter()
+            saved = [dict(est), dict(fits), dict(coupling)]
+            joint.beta = [coupling[i] for i in live]
+            f_before = joint.residual(np.array([est[i] for i in live]).ravel())
+            moved = False
+            for i in doubtful:
+                prob = problem(i)
+                fit = _solve(prob, st, time.perf_counter(), start=est[i], refine_only=True, rescreen=True)
+                if fit.status != "failed" and abs(fit.d - est[i][3]) > 1e-6:
+                    est[i], fits[i], moved = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
+                    coupling[i] = prob.coupling(est[i])
+            if moved:
+                joint.beta = [coupling[i] for i in live]
+                polished, beta, f_after = _joint_branches(joint, np.array([est[i] for i in live]), joint.beta)
+            if moved and f_after < f_before:
+                adopt(polished, beta, tr)
+            else:
+                for kept, now in zip(saved, (est, fits, coupling)):
+                    now.update(kept)
         # the couplings were refitted at the joint result
         joint.beta = [coupling[i] for i in live]
         try:
