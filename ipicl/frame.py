@@ -360,7 +360,7 @@ def _joint_branches(joint, start, beta, hops=3, rounds=2):
                     q = p.copy()
                     q[k, 2] = _valley_z(system, p[k, 2], p[k, 3], d_new, joint.lower[k, 2], joint.upper[k, 2])
                     q[k, 3] = d_new
-                    q, b_q, f_q = _joint_lm(joint, q, beta, iterations=5, move=joint.neighbours[k])
+                    q, b_q, f_q = _joint_lm(joint, q, beta, iterations=3, move=joint.neighbours[k])
                     if not f_q < f:
                         break
                     p, beta, f, changed = q, b_q, f_q, True
@@ -465,8 +465,9 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                     est[i], fits[i], moved = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
                     coupling[i] = prob.coupling(est[i])
             if moved:
+                # the re-screened particles chose their branch in their own refit: no hops here
                 joint.beta = [coupling[i] for i in live]
-                polished, beta, f_after = _joint_branches(joint, np.array([est[i] for i in live]), joint.beta)
+                polished, beta, f_after = _joint_lm(joint, np.array([est[i] for i in live]), joint.beta)
             if moved and f_after < f_before:
                 adopt(polished, beta, tr)
             else:
