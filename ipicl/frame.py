@@ -452,7 +452,7 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
         # sweeps while its neighbours were still off: its basins are screened again with them in
         # place, and the result kept where the cluster's residual drops. Not a low_signal one:
         # the data barely show it, and at the paper's noise most particles are (table 2: 88 of
-        # 200), where re-screening them cost 40 % more time for no gain
+        # 200), where re-screening them too cost 8 % more time for no clear gain
         doubtful = [i for i in live if fits[i].status in ("at_bound", "poor_fit")]
         if doubtful:
             tr = time.perf_counter()
