@@ -676,10 +676,21 @@ def _gauss_newton_covariance(image, p, steps, obs, f_min):
     return cov[:p.size, :p.size]
 
 
+def _difference_steps(lower, upper, periods):
+    """Finite-difference steps (..., 4) (m) of (x, y, z, d): a thousandth of the search interval
+    (1e-9 m where it is empty) and a twentieth of the fringe period ``periods`` (..., m; None
+    or 0: 1 um) in d."""
+    span = np.asarray(upper, float) - np.asarray(lower, float)
+    steps = np.empty(span.shape)
+    steps[..., :3] = 1e-3 * np.where(span[..., :3] > 0, span[..., :3], 1e-6)
+    per = np.array([p or 1e-6 for p in np.ravel(np.asarray(periods, dtype=object))], float)
+    steps[..., 3] = per.reshape(span.shape[:-1]) / 20
+    return steps
+
+
 def _fisher_covariance(prob, p, f_min, period):
     """Covariance (4, 4) of (x, y, z, d) of one particle (:func:`_gauss_newton_covariance`)."""
-    span = prob.upper - prob.lower
-    steps = np.r_[1e-3 * span[:3], (period or 1e-6) / 20]
+    steps = _difference_steps(prob.lower, prob.upper, period)
     return _gauss_newton_covariance(lambda q: prob._render(q, "intensity"), p, steps, prob.obs, f_min)
 
 

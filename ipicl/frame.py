@@ -26,8 +26,8 @@ import numpy as np
 
 from . import mismatch
 from ._parallel import process_pool
-from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _finish, _fringe_period, _solve,
-                  _gauss_newton_covariance, piston_phase, snippet_window)
+from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
+                  _solve, _gauss_newton_covariance, piston_phase, snippet_window)
 from .render import footprints, render
 from .scene import Emitters, Particles
 
@@ -63,17 +63,26 @@ def overlap_clusters(boxes, margin_px=4.0):
             i = parent[i]
         return i
 
-    xs = np.array([b.x_px for b in boxes])
-    ys = np.array([b.y_px for b in boxes])
-    rs = np.array([0.5 * b.d_px + margin_px for b in boxes])
+    touching = _touching(boxes, margin_px)
     for i in range(n):
-        touch = np.nonzero(np.hypot(xs[i + 1:] - xs[i], ys[i + 1:] - ys[i]) < rs[i + 1:] + rs[i])[0] + i + 1
-        for j in touch:
+        for j in np.nonzero(touching[i, i + 1:])[0] + i + 1:
             parent[find(int(j))] = find(i)
     groups = {}
     for i in range(n):
         groups.setdefault(find(i), []).append(i)
     return sorted(groups.values(), key=lambda g: g[0])
+
+
+#: Growth (pixels) of a box disc beyond the box uncertainty for the clustering: diffraction rings.
+_RING_MARGIN_PX = 4.0
+
+
+def _touching(boxes, margin_px):
+    """(N, N) bool: whether the discs of two boxes, each grown by ``margin_px``, touch."""
+    xy = np.array([[b.x_px, b.y_px] for b in boxes], float).reshape(-1, 2)
+    r = np.array([0.5 * b.d_px + margin_px for b in boxes])
+    dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    return dist < r[:, None] + r[None, :]
 
 
 @dataclass
@@ -184,32 +193,37 @@ class _Joint:
         self.upper = np.array([p.upper for p in probs])
         self.beta = [coupling[i] for i in cluster]
         self.system, self.st, self.shape = system, st, img.shape
-        # which particles' box discs (grown by the clustering margin) touch which
-        xy = np.array([[boxes[i].x_px, boxes[i].y_px] for i in cluster])
-        r = np.array([0.5 * boxes[i].d_px + u + 4.0 for i in cluster])
-        touch = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) < r[:, None] + r[None]
-        self.neighbours = [list(np.nonzero(row)[0]) for row in touch]
+        self._kw = dict(window=self.window, precision=st.precision, backend=st.backend, queue=st.queue,
+                        terms=st.terms)
+        # which particles' box discs (grown as for the clustering) touch which
+        touching = _touching([boxes[i] for i in cluster], u + _RING_MARGIN_PX)
+        self.neighbours = [list(np.nonzero(row)[0]) for row in touching]
 
-    def image(self, v):
-        """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4))."""
-        st = self.st
-        kw = dict(window=self.window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
+    def field(self, row):
+        """Field (M, N), complex, of one particle (x, y, z, d) on the window, as rendered."""
+        x, y, z, d = row
+        return render(self.system, Particles(x, y, z, d), self.shape, mode="field", **self._kw)
+
+    def image(self, v, fields=None):
+        """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4)); ``fields``:
+        their :meth:`field`, where already rendered."""
+        rows = np.reshape(v, (-1, 4))
         f = 0
-        for k, (x, y, z, d) in enumerate(np.reshape(v, (-1, 4))):
-            f = f + render(self.system, Particles(x, y, z, d), self.shape, mode="field", **kw) * (
-                self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
+        for k, (x, y, z, d) in enumerate(rows):
+            fk = self.field(rows[k]) if fields is None else fields[k]
+            f = f + fk * (self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
         sim = f.real ** 2 + f.imag ** 2
-        return np.sqrt(sim) if st.observable == "modulus" else sim
+        return np.sqrt(sim) if self.st.observable == "modulus" else sim
 
     def residual(self, v):
         return mismatch.residual_mismatch(self.image(v), self.obs)
 
 
-def _branch_bounds(joint, est):
-    """The cluster's bounds (N, 4), each d held within a third of a fringe period of its estimate."""
+def _branch_bounds(joint, est, periods):
+    """The cluster's bounds (N, 4), each d held within a third of its fringe period of its estimate."""
     lower, upper = joint.lower.copy(), joint.upper.copy()
-    for k, d in enumerate(est[:, 3]):
-        per = _fringe_period(joint.system, d) or 1e-6
+    for k, (d, per) in enumerate(zip(est[:, 3], periods)):
+        per = per or 1e-6
         lower[k, 3], upper[k, 3] = max(lower[k, 3], d - per / 3), min(upper[k, 3], d + per / 3)
     return lower, upper
 
@@ -241,30 +255,25 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
     (estimates (N, 4), couplings (N,) complex, residual ``mismatch.residual_mismatch``) at the
     best point seen: the start where nothing lowered the residual.
     """
-    system, st = joint.system, joint.st
-    kw = dict(window=joint.window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
-    modulus = st.observable == "modulus"
+    system = joint.system
+    modulus = joint.st.observable == "modulus"
     obs = joint.obs.ravel()
     total = float(((obs - obs.mean()) ** 2).sum())
     start = np.asarray(start, float)
     n = start.shape[0]
-    lower, upper = _branch_bounds(joint, start)
-    span = upper - lower
-    steps = np.empty((n, 4))
-    steps[:, :3] = 1e-3 * np.where(span[:, :3] > 0, span[:, :3], 1e-6)
-    steps[:, 3] = [(_fringe_period(system, d) or 1e-6) / 20 for d in start[:, 3]]
+    periods = [_fringe_period(system, d) for d in start[:, 3]]
+    lower, upper = _branch_bounds(joint, start, periods)
+    steps = _difference_steps(lower, upper, periods)
     beta = np.asarray(beta, complex)
     amp = np.abs(beta)
     move = list(range(n)) if move is None else list(move)
 
     def field(row):
-        x, y, z, d = row
-        f = render(system, Particles(x, y, z, d), joint.shape, mode="field", **kw).ravel()
-        f *= np.exp(-1j * piston_phase(system, x, z))
+        f = joint.field(row).ravel()
+        f *= np.exp(-1j * piston_phase(system, row[0], row[2]))
         return f
 
-    def evaluate(p, psi, fields=None):
-        fields = np.array([field(row) for row in p]) if fields is None else fields
+    def evaluate(p, psi, fields):
         c = amp * np.exp(1j * psi)
         tot = c @ fields
         sim = tot.real ** 2 + tot.imag ** 2
@@ -276,7 +285,7 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
 
     p = np.clip(start, lower, upper)
     psi = np.angle(beta)
-    rss, cur = evaluate(p, psi)
+    rss, cur = evaluate(p, psi, np.array([field(row) for row in p]))
     rss0 = rss
     lam = 1e-3
     for _ in range(int(iterations)):
@@ -307,7 +316,11 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
             p_new = p.copy()
             p_new[move] = np.clip(p[move] + delta[:4 * len(move)].reshape(-1, 4), lower[move], upper[move])
             psi_new = psi + delta[4 * len(move):4 * len(move) + n]
-            rss_new, new = evaluate(p_new, psi_new)
+            # only the particles that move need rendering again
+            fields = cur["fields"].copy()
+            for k in move:
+                fields[k] = field(p_new[k])
+            rss_new, new = evaluate(p_new, psi_new, fields)
             if rss_new < rss:
                 gain = (rss - rss_new) / max(rss, 1e-300)
                 p, psi, rss, cur = p_new, psi_new, rss_new, new
@@ -378,10 +391,15 @@ def _joint_spread(joint, est):
     correlation with its neighbours' parameters, which the one-at-a-time fit holds fixed.
     """
     n = est.shape[0]
-    steps = np.empty((n, 4))
-    steps[:, :3] = 1e-3 * (joint.upper - joint.lower)[:, :3]
-    steps[:, 3] = [(_fringe_period(joint.system, d) or 1e-6) / 20 for d in est[:, 3]]
-    cov = _gauss_newton_covariance(joint.image, est.ravel(), steps.ravel(), joint.obs, joint.residual(est.ravel()))
+    steps = _difference_steps(joint.lower, joint.upper, [_fringe_period(joint.system, d) for d in est[:, 3]])
+    base = [joint.field(row) for row in est]
+
+    def image(q):
+        # a difference moves one particle: the others' fields are the ones at est
+        rows = np.reshape(q, (-1, 4))
+        return joint.image(rows, [b if np.array_equal(r, e) else joint.field(r) for r, e, b in zip(rows, est, base)])
+
+    cov = _gauss_newton_covariance(image, est.ravel(), steps.ravel(), joint.obs, joint.residual(est.ravel()))
     return np.sqrt(np.abs(np.diag(cov))).reshape(n, 4)
 
 
@@ -470,11 +488,11 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 # the re-screened particles chose their branch in their own refit: no hops here
                 joint.beta = [coupling[i] for i in live]
                 polished, beta, f_after = _joint_lm(joint, np.array([est[i] for i in live]), joint.beta)
-            if moved and f_after < f_before:
-                adopt(polished, beta, tr)
-            else:
-                for kept, now in zip(saved, (est, fits, coupling)):
-                    now.update(kept)
+                if f_after < f_before:
+                    adopt(polished, beta, tr)
+                else:
+                    for kept, now in zip(saved, (est, fits, coupling)):
+                        now.update(kept)
         # the couplings were refitted at the joint result
         joint.beta = [coupling[i] for i in live]
         try:
@@ -573,7 +591,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         raise ValueError("workers > 1 needs queue=None: an OpenCL queue cannot be sent to other processes "
                          "(each worker opens its own, see PYOPENCL_CTX)")
     u = float(box_uncertainty_px)
-    margin = u + 4.0 if margin_px is None else float(margin_px)
+    margin = u + _RING_MARGIN_PX if margin_px is None else float(margin_px)
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     workers = min(int(workers), len(clusters))
     if workers == 1:
