@@ -4,6 +4,7 @@ Run ``ipicl --help`` or ``ipicl SUBCOMMAND --help``.
 """
 
 import argparse
+import math
 import sys
 import time
 from importlib import resources
@@ -362,6 +363,15 @@ def cmd_fit(args):
     for name in ("min_radius_px", "max_radius_px", "threshold"):
         if getattr(args, name) is not None:
             detection[name] = getattr(args, name)
+    roll = None
+    if args.roll is not None:
+        if args.roll == "auto":
+            roll = "auto"
+        else:
+            try:
+                roll = math.radians(float(args.roll))
+            except ValueError:
+                raise ValueError(f"--roll must be an angle in degrees or 'auto', got {args.roll!r}") from None
     bar = _Progress(0)
 
     def show_progress(done, total, rec):
@@ -375,7 +385,7 @@ def cmd_fit(args):
     run = run_frames(args.frames, system, boxes=args.boxes, workers=args.workers, scheduler=args.scheduler,
                      out=out, resume=args.resume, box_uncertainty_px=args.box_uncertainty_px, sweeps=args.sweeps,
                      detection=detection, pictures=not args.no_pictures, max_side=args.picture_size,
-                     device=args.device, progress=progress, command=["ipicl", *args.argv], **settings)
+                     device=args.device, roll=roll, progress=progress, command=["ipicl", *args.argv], **settings)
     tot = run.info["totals"]
     ok = tot["done"] + tot["skipped"]
     for f in run.failed:
@@ -445,7 +455,7 @@ examples:
 
   # the fj_ipi droplet frames with their hand-drawn circles as boxes (an external detector):
   ipicl fit ../shared/data/fj_ipi/000000.png --system ipicl/data/systems/fj_ipi.toml \\
-      --boxes ../shared/data/fj_ipi/ --box-uncertainty-px 3 --d-range-um 20 200 --out fj_fit/
+      --boxes ../shared/data/fj_ipi/ --box-uncertainty-px 3 --d-range-um 20 200 --roll auto --out fj_fit/
 
   # a quick look (no polish, one sweep), then the full fit of the same frames, resumable:
   ipicl fit frames/*.tif --preset bubble_tank --out quick/ --no-polish --sweeps 1
@@ -584,6 +594,10 @@ errors of --box-error-px, standing in for a detector).""")
     g.add_argument("--min-radius-px", type=float, metavar="PX", help="smallest PI radius searched (px, default 8)")
     g.add_argument("--max-radius-px", type=float, metavar="PX", help="largest PI radius searched (px, default 64)")
     g.add_argument("--threshold", type=float, metavar="SCORE", help="detector's circle score threshold in [0, 1] (default 0.25)")
+    g.add_argument("--roll", metavar="DEG_OR_auto",
+                   help="camera roll: turn each frame so its fringes run along the columns, as the model's do; "
+                        "an angle (deg, of the direction across the recorded fringes from +x towards +y) or "
+                        "'auto' to measure it per frame (the fj_ipi frames need about 7 deg)")
     g = p.add_argument_group("inverse problem")
     g.add_argument("--d-range-um", type=float, nargs=2, metavar=("DMIN", "DMAX"),
                    help="diameter search interval (um, default 20 300)")

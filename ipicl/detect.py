@@ -51,7 +51,7 @@ from scipy import special
 
 from .box import Box
 
-__all__ = ["detect", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
+__all__ = ["detect", "fringe_roll", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
 
 # Defaults: see docs/detection.md for the reasoning behind each value.
 DEFAULT_MIN_RADIUS_PX = 8.0
@@ -605,6 +605,67 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         boxes = _drop_glare_partners(smooth, boxes)
     boxes = [_rim_radius(smooth, b) for b in boxes]
     return boxes
+
+
+def fringe_roll(image, boxes=None):
+    """Roll of the frame: the angle of the direction across the PIs' fringes (rad).
+
+    The forward model has the scattering plane along the pixel rows, so its fringes run along
+    the columns and the direction across them is +x. A camera rolled about its optical axis
+    records every PI's fringes turned by the same angle; unmodelled, a roll of a few degrees
+    shifts the fringes of a 60-pixel PI by most of a period from its top to its bottom and no
+    fit can match them. The angle is the dominant direction of the sum of the PIs' gradient
+    structure tensors (Gaussian derivatives of sigma 1 pixel), each normalised to unit trace so
+    that bright PIs do not outvote dim ones. Pass it to :func:`ipicl.frames_io.derotate` to turn the frame back.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Raw frame.
+    boxes : sequence of Box, optional
+        The PIs to measure on (by default :func:`detect`'s); of them, those of score >= 0.5
+        (all of them where fewer than three score so high): weak circles are mostly noise.
+
+    Returns
+    -------
+    float
+        Angle (rad) from +x towards +y (down the rows), in (-pi/2, pi/2].
+
+    Raises
+    ------
+    ValueError
+        If ``image`` is invalid or no PI (with fringes) is found.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> yy, xx = np.indices((120, 120))
+    >>> tilt = np.radians(8.0)                    # fringes turned by 8 degrees
+    >>> phase = 2 * np.pi * 0.12 * (np.cos(tilt) * xx + np.sin(tilt) * yy)
+    >>> frame = (np.hypot(xx - 60, yy - 60) < 30) * (1 + np.cos(phase))
+    >>> round(float(np.degrees(fringe_roll(frame, [Box(60, 60, 60)]))), 1)
+    8.0
+    """
+    img = _check_image(image)
+    found = detect(img) if boxes is None else list(boxes)
+    boxes = [b for b in found if b.score >= 0.5]
+    if len(boxes) < 3:
+        boxes = found
+    if not boxes:
+        raise ValueError("fringe_roll: no particle image found to measure the fringes on")
+    # Gaussian derivatives: isotropic, where the Sobel operator turns a tilt of 8 degrees at
+    # 0.2 cycles per pixel into 7
+    grad = (ndi.gaussian_filter(img, 1.0, order=(0, 1)), ndi.gaussian_filter(img, 1.0, order=(1, 0)))
+    across = _fringe_direction(grad, boxes)
+    if across is None:
+        raise ValueError("fringe_roll: the particle images show no gradient (no fringes)")
+    angle = math.atan2(float(across[1]), float(across[0]))
+    # a direction, not a vector: fold into (-pi/2, pi/2]
+    if angle <= -math.pi / 2:
+        angle += math.pi
+    elif angle > math.pi / 2:
+        angle -= math.pi
+    return angle
 
 
 def _drop_glare_partners(img, boxes):

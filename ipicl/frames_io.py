@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_frame", "frame_paths", "FRAME_SUFFIXES"]
+__all__ = ["read_frame", "frame_paths", "derotate", "derotated_pixels", "original_pixels", "FRAME_SUFFIXES"]
 
 #: File name endings taken as frames when a folder is given (case-insensitive).
 FRAME_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".npy")
@@ -145,3 +145,116 @@ def frame_paths(items):
         else:
             out.append(p)
     return out
+
+
+def _roll_matrix(angle):
+    """(row, col) matrix taking a vector of the derotated frame to the original frame."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, s], [-s, c]])
+
+
+def _centre(shape):
+    return (np.asarray(shape[:2], dtype=float) - 1.0) / 2.0
+
+
+def derotate(image, angle):
+    """The frame turned about its centre so that a direction at ``angle`` becomes the +x axis.
+
+    The forward model puts the scattering plane along the pixel rows (fringes along the
+    columns). A camera rolled about its optical axis records the fringes tilted; turning the
+    frame by the roll (:func:`ipicl.detect.fringe_roll` measures it) brings them back. Cubic
+    spline interpolation; the corners that come from outside the frame take its median (its
+    background), not a replicated edge, which would draw streaks.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Frame (any units).
+    angle : float
+        Angle (rad) of the original frame's direction that becomes +x (along the rows), measured
+        from +x towards +y (down the rows); in [-pi/2, pi/2].
+
+    Returns
+    -------
+    ndarray of shape (M, N), float64
+
+    Raises
+    ------
+    ValueError
+        If ``image`` is not 2-D or ``angle`` is not finite and in [-pi/2, pi/2].
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> img = np.zeros((41, 41)); img[20, 30] = 1.0     # 10 px right of the centre
+    >>> out = derotate(img, np.pi / 2)                  # the +y direction becomes +x
+    >>> [int(v) for v in np.unravel_index(np.argmax(out), out.shape)]   # now 10 px above it
+    [10, 20]
+    """
+    from scipy import ndimage as ndi
+
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2:
+        raise ValueError(f"image must be 2-D, got shape {img.shape}")
+    angle = _check_angle(angle)
+    if angle == 0.0:
+        return img.copy()
+    mat = _roll_matrix(angle)
+    c = _centre(img.shape)
+    return ndi.affine_transform(img, mat, offset=c - mat @ c, order=3, mode="constant",
+                                cval=float(np.median(img)))
+
+
+def _check_angle(angle):
+    angle = float(angle)
+    if not (np.isfinite(angle) and abs(angle) <= np.pi / 2):
+        raise ValueError(f"angle must be finite and in [-pi/2, pi/2] rad, got {angle!r}")
+    return angle
+
+
+def derotated_pixels(col, row, angle, shape):
+    """Pixel coordinates in the frame made by :func:`derotate` of points (col, row) of the original.
+
+    Parameters
+    ----------
+    col, row : array_like
+        Column and row (pixels) in the original frame.
+    angle : float
+        The angle given to :func:`derotate` (rad).
+    shape : (int, int)
+        Frame shape (rows, cols).
+
+    Returns
+    -------
+    (ndarray, ndarray)
+        Column and row in the derotated frame.
+
+    Examples
+    --------
+    >>> c, r = derotated_pixels(30.0, 20.0, np.pi / 2, (41, 41))
+    >>> round(float(c), 6), round(float(r), 6)
+    (20.0, 10.0)
+    """
+    mat = _roll_matrix(_check_angle(angle))
+    c = _centre(shape)
+    p = np.stack([np.asarray(row, dtype=float), np.asarray(col, dtype=float)])
+    q = np.tensordot(mat.T, p - c.reshape((2,) + (1,) * (p.ndim - 1)), axes=1) + c.reshape((2,) + (1,) * (p.ndim - 1))
+    return q[1], q[0]
+
+
+def original_pixels(col, row, angle, shape):
+    """Pixel coordinates in the original frame of points (col, row) of the derotated one.
+
+    The inverse of :func:`derotated_pixels`.
+
+    Examples
+    --------
+    >>> c, r = original_pixels(20.0, 10.0, np.pi / 2, (41, 41))
+    >>> round(float(c), 6), round(float(r), 6)
+    (30.0, 20.0)
+    """
+    mat = _roll_matrix(_check_angle(angle))
+    c = _centre(shape)
+    p = np.stack([np.asarray(row, dtype=float), np.asarray(col, dtype=float)])
+    q = np.tensordot(mat, p - c.reshape((2,) + (1,) * (p.ndim - 1)), axes=1) + c.reshape((2,) + (1,) * (p.ndim - 1))
+    return q[1], q[0]

@@ -185,7 +185,7 @@ def fit_one_frame(task):
         file path; or a list of Box), ``detection`` (keyword arguments of
         :func:`ipicl.detect.detect`), ``box_uncertainty_px``, ``sweeps``, ``settings`` (fields of
         :class:`ipicl.fit.FitSettings`), ``device``, ``pictures`` (bool), ``max_side``, and
-        optionally ``cluster_workers`` (processes for the frame's overlap clusters, numpy backend
+        optionally ``roll`` (see :func:`fit_frames`) and ``cluster_workers`` (processes for the frame's overlap clusters, numpy backend
         only: ``fit_frame(workers=...)``).
 
     Returns
@@ -193,17 +193,18 @@ def fit_one_frame(task):
     dict
         ``key``, ``path``, ``status`` ("done" or "failed"), ``reason``, ``rows`` (list of dict,
         :data:`COLUMNS`), ``n_boxes``, ``seconds`` (read, detect, fit, pictures, total),
-        ``device`` (of the fit), ``host``, ``pid``, ``pictures`` (name to PNG bytes), ``warnings``.
+        ``device`` (of the fit), ``host``, ``pid``, ``pictures`` (name to PNG bytes), ``warnings``,
+        ``roll`` (the frame's roll, rad; 0 when not derotated).
     """
-    from .detect import detect
+    from .detect import detect, fringe_roll
     from .fit import FitSettings
     from .frame import fit_frame
-    from .frames_io import read_frame
+    from .frames_io import derotate, derotated_pixels, original_pixels, read_frame
 
     t0 = time.perf_counter()
     out = {"key": task["key"], "path": str(task["path"]), "status": "failed", "reason": "", "rows": [],
            "n_boxes": 0, "seconds": {}, "device": "", "host": platform.node(),
-           "pid": os.getpid(), "pictures": {}, "warnings": []}
+           "pid": os.getpid(), "pictures": {}, "warnings": [], "roll": 0.0}
     stage = "read"
     try:
         settings = dict(task["settings"])
@@ -213,21 +214,44 @@ def fit_one_frame(task):
         st = FitSettings(**settings)
         system = task["system"]
         image = read_frame(task["path"])
+        roll = task.get("roll")
+        if roll is not None and roll != "auto":
+            # the model's fringes run along the columns: turn a rolled camera's frame to match
+            out["roll"] = float(roll)
+            image = derotate(image, out["roll"])
         t1 = time.perf_counter()
         out["seconds"]["read"] = t1 - t0
         stage = "detect"
         spec = task["boxes"]
-        if spec is None:
-            det = dict(task["detection"])
-            boxes = detect(image, system if "z_range_m" in det else None, **det)
-            if not boxes:
+        det = dict(task["detection"])
+
+        def detected():
+            found = detect(image, system if "z_range_m" in det else None, **det)
+            if not found:
                 raise ValueError("no particle image found by the detector (see the detection settings)")
+            return found
+
+        if spec is None:
+            boxes = detected()
         elif isinstance(spec, (str, Path)):
             boxes = _read_boxes(spec)
             if not boxes:
                 raise ValueError(f"boxes file {spec} holds no box")
         else:
             boxes = list(spec)
+        if roll == "auto":
+            # measured on the PIs as recorded, then the frame is turned and searched again
+            stage = "roll"
+            out["roll"] = fringe_roll(image, boxes)
+            image = derotate(image, out["roll"])
+            stage = "detect"
+            if spec is None:
+                boxes = detected()
+        if spec is not None and out["roll"]:
+            # given boxes are in the recorded frame's pixels
+            cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], out["roll"],
+                                          image.shape)
+            boxes = [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
         out["n_boxes"] = len(boxes)
         t2 = time.perf_counter()
         out["seconds"]["detect"] = t2 - t1
@@ -250,6 +274,13 @@ def fit_one_frame(task):
             except Exception as exc:  # pictures are a by-product: a failure there keeps the fit
                 out["warnings"].append(f"pictures not drawn: {type(exc).__name__}: {exc}")
             out["seconds"]["pictures"] = time.perf_counter() - t3
+        if out["roll"]:
+            # the table's pixel coordinates are the recorded frame's (the pictures show the turned one)
+            for a, b in (("col", "row"), ("box_col", "box_row")):
+                cols, rows = original_pixels([r[a] for r in out["rows"]], [r[b] for r in out["rows"]], out["roll"],
+                                             image.shape)
+                for r, c, w in zip(out["rows"], cols, rows):
+                    r[a], r[b] = float(c), float(w)
     except Exception as exc:  # a bad frame is reported and the batch goes on
         out["status"] = "failed"
         brief = f"{type(exc).__name__}: {exc}"
@@ -395,6 +426,8 @@ def _fingerprint(task, system_toml, settings_record):
     boxes = spec if spec is None or isinstance(spec, str) else [dataclasses.astuple(b) for b in spec]
     doc = {"path": str(Path(task["path"]).resolve()), "system": system_toml, "settings": settings_record,
            "detection": task["detection"], "boxes": boxes, "u": task["box_uncertainty_px"], "sweeps": task["sweeps"]}
+    if task.get("roll") is not None:
+        doc["roll"] = task["roll"]
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -476,7 +509,7 @@ def _result_or_failure(fut, task):
 
 def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=None, resume=False,
                box_uncertainty_px=1.0, sweeps=3, detection=None, pictures=True, max_side=1280, device=None,
-               progress=None, command=None, **settings):
+               roll=None, progress=None, command=None, **settings):
     """Fit a batch of frames; the engine of :func:`fit_frames` and ``ipicl fit``.
 
     Parameters are those of :func:`fit_frames`, and:
@@ -511,6 +544,13 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         raise ValueError(f"system must be an OpticalSystem, got {type(system).__name__}")
     if resume and out is None:
         raise ValueError("resume needs out (the folder of the run to resume)")
+    if roll is not None and not (isinstance(roll, str) and roll == "auto"):
+        try:
+            roll = float(roll)
+        except (TypeError, ValueError):
+            raise ValueError(f"roll must be None, 'auto' or an angle in [-pi/2, pi/2] rad, got {roll!r}") from None
+        if not (np.isfinite(roll) and abs(roll) <= np.pi / 2):
+            raise ValueError(f"roll must be None, 'auto' or an angle in [-pi/2, pi/2] rad, got {roll!r}")
     requested = int(workers) if workers is not None else (os.cpu_count() or 1)
     n_local = min(requested, len(paths))
     serial = scheduler is None and n_local <= 1
@@ -528,7 +568,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     for path, key, spec in zip(paths, keys, specs):
         task = {"path": str(path), "key": key, "system": system, "boxes": spec, "detection": detection,
                 "box_uncertainty_px": u, "sweeps": int(sweeps), "settings": settings, "device": device,
-                "pictures": bool(pictures and out is not None), "max_side": max_side}
+                "pictures": bool(pictures and out is not None), "max_side": max_side, "roll": roll}
         task["fingerprint"] = _fingerprint(task, system_toml, settings_record)
         done = _finished(out, key, task["fingerprint"]) if resume else None
         if done is not None:
@@ -552,7 +592,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         "started": started, "command": command, "versions": _versions(),
         "system_toml": system_toml,
         "settings": {"fit": settings_record, "box_uncertainty_px": u, "sweeps": int(sweeps),
-                     "detection": detection,
+                     "detection": detection, "roll": roll,
                      "boxes": "detected" if boxes is None else (str(boxes) if isinstance(boxes, (str, Path))
                                                                 else "given per frame")},
         "execution": {"mode": mode, "workers": None if scheduler is not None else n_local,
@@ -565,7 +605,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         for res in results:
             key = res["key"]
             rec = {k: res[k] for k in ("path", "status", "reason", "n_boxes", "seconds", "device", "host", "pid",
-                                       "warnings")}
+                                       "warnings", "roll")}
             rec = {"frame": key, **rec, "n_particles": len(res["rows"]),
                    "particles_by_status": _count(r["status"] for r in res["rows"])}
             rec["fingerprint"] = fingerprints[key]
@@ -615,7 +655,7 @@ def _count(items):
 
 
 def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=None, resume=False,
-               box_uncertainty_px=1.0, sweeps=3, detection=None, pictures=True, device=None, **settings):
+               box_uncertainty_px=1.0, sweeps=3, detection=None, pictures=True, device=None, roll=None, **settings):
     """Fit every particle of a batch of camera frames: the Python mirror of ``ipicl fit``.
 
     Parameters
@@ -652,6 +692,15 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         Draw the overlay and residual pictures (only with ``out``).
     device : int, optional
         OpenCL device index (see ``ipicl info``), used with ``backend="opencl"``.
+    roll : None, "auto" or float, optional
+        Roll of the camera about its optical axis: the angle (rad, in [-pi/2, pi/2], from +x
+        towards +y) of the direction across the recorded fringes. The model's fringes run
+        along the columns, so each frame is first turned by this angle
+        (:func:`ipicl.frames_io.derotate`); ``"auto"`` measures it per frame
+        (:func:`ipicl.detect.fringe_roll`). Detection and fit work on the turned frame, whose
+        axes are the system's x, y; the table's pixel coordinates (``col``, ``row``,
+        ``box_*``; given boxes too) are the recorded frame's, the pictures show the turned
+        frame, and ``run.json`` records each frame's angle. None (default): no turn.
     **settings
         Fields of :class:`ipicl.fit.FitSettings` (e.g. ``d_range=(20e-6, 300e-6)``,
         ``polish=False``, ``ensemble=0``).
@@ -688,4 +737,4 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     """
     return run_frames(paths, system, boxes=boxes, workers=workers, scheduler=scheduler, out=out, resume=resume,
                       box_uncertainty_px=box_uncertainty_px, sweeps=sweeps, detection=detection,
-                      pictures=pictures, device=device, **settings).table()
+                      pictures=pictures, device=device, roll=roll, **settings).table()

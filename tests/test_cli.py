@@ -233,3 +233,17 @@ def test_fit_set_passes_fit_settings_and_rejects_unknown(tmp_path, capsys, tif_f
     assert json.loads((tmp_path / "c" / "run.json").read_text())["settings"]["fit"]["free_amplitude"] is True
     assert main(["fit", *common, "--out", str(tmp_path / "b"), "--set", "gridsteps=30"]) == 1
     assert "gridsteps" in capsys.readouterr().err
+
+
+def test_fit_roll_option(tmp_path, capsys, tif_frames):
+    paths, _ = tif_frames
+    boxes = str(paths[0].parent / "boxes")
+    assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", boxes, "--roll", "sideways",
+                 "--out", str(tmp_path / "bad")]) == 1
+    assert "--roll" in capsys.readouterr().err
+    out = tmp_path / "out"
+    assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", boxes, "--roll", "3",
+                 "--out", str(out), "--workers", "1", "--no-pictures", *FAST]) == 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["settings"]["roll"] == pytest.approx(np.radians(3.0))
+    assert info["frames"][0]["roll"] == pytest.approx(np.radians(3.0))

@@ -283,3 +283,64 @@ def test_fifty_frame_synthetic_experiment_in_parallel(tmp_path):
         err_z.extend(np.abs(z - truth.z))
     assert np.median(err_z) < 50e-6
     assert len(list((tmp_path / "fit" / "pictures").glob("*_overlay.png"))) == 50
+
+
+# ---------------------------------------------------------------------------------------------
+# a camera rolled about its optical axis
+def test_derotate_and_pixel_maps_agree():
+    from ipicl.frames_io import derotate, derotated_pixels, original_pixels
+
+    img = np.zeros((61, 80))
+    img[12, 57] = 1.0
+    a = np.radians(25.0)
+    out = derotate(img, a)
+    c, r = derotated_pixels(57.0, 12.0, a, img.shape)
+    peak = np.unravel_index(np.argmax(out), out.shape)
+    assert abs(peak[0] - r) < 0.75 and abs(peak[1] - c) < 0.75
+    back = original_pixels(c, r, a, img.shape)
+    np.testing.assert_allclose(back, (57.0, 12.0), atol=1e-12)
+    np.testing.assert_array_equal(derotate(img, 0.0), img)
+    with pytest.raises(ValueError, match="angle"):
+        derotate(img, 2.0)
+
+
+def test_fringe_roll_measures_the_tilt_of_rendered_fringes(frames):
+    from ipicl.detect import fringe_roll
+    from ipicl.frames_io import derotate, original_pixels
+
+    paths, truths = frames
+    img, truth = read_frame(paths[1]), truths[1]  # d = 241 um: a dozen fringes
+    col, row = SYSTEM.to_pixels(truth.x, truth.y, truth.z, SHAPE)
+    d_px = SYSTEM.d_pi(truth.z[0]) / SYSTEM.pixel_pitch
+    for deg in (0.0, -9.0, 5.0):
+        tilted = derotate(img, -np.radians(deg))  # the fringes (and the PI about the centre) turned by deg
+        c, r = original_pixels(col, row, np.radians(deg), SHAPE)
+        # one noisy 36-pixel PI: noise moves the estimate by a few tenths of a degree
+        assert abs(np.degrees(fringe_roll(tilted, [Box(c[0], r[0], d_px)])) - deg) < 1.0
+    with pytest.raises(ValueError, match="no particle image"):
+        fringe_roll(np.zeros((40, 40)) + np.arange(40.0), [])
+
+
+def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
+    from ipicl.frames_io import derotate, original_pixels
+
+    paths, truths = frames
+    a = np.radians(6.0)
+    path = tmp_path / "rolled.npy"
+    np.save(path, derotate(read_frame(paths[1]), -a))
+    truth = truths[1]
+    col, row = SYSTEM.to_pixels(truth.x, truth.y, truth.z, SHAPE)
+    # the box and the expected pixel position are the recorded (rolled) frame's
+    c_rec, r_rec = original_pixels(col, row, a, SHAPE)
+    box = Box(float(c_rec[0]) + 0.4, float(r_rec[0]) - 0.3, SYSTEM.d_pi(truth.z[0]) / SYSTEM.pixel_pitch + 0.5)
+    plain = run_frames([path], SYSTEM, boxes=[[box]], workers=1, box_uncertainty_px=1.5, **FAST)
+    turned = run_frames([path], SYSTEM, boxes=[[box]], workers=1, box_uncertainty_px=1.5, roll="auto",
+                        out=tmp_path / "out", **FAST)
+    (p,), (t,) = plain.rows, turned.rows
+    assert abs(np.degrees(turned.frames[0]["roll"]) - 6.0) < 1.0
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["settings"]["roll"] == "auto"
+    assert t["mismatch_residual"] < 0.5 * p["mismatch_residual"]
+    assert abs(t["d"] - truth.d[0]) < 1e-6 and abs(t["z"] - truth.z[0]) < 5e-5
+    assert abs(t["col"] - c_rec[0]) < 0.5 and abs(t["row"] - r_rec[0]) < 0.5
+    with pytest.raises(ValueError, match="roll"):
+        run_frames([path], SYSTEM, boxes=[[box]], workers=1, roll=3.0)
