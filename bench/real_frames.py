@@ -37,9 +37,9 @@ import numpy as np
 
 from ipicl import Box, Particles, render
 from ipicl.baseline import fft_bb
-from ipicl.detect import detect
+from ipicl.detect import detect, fringe_roll
 from ipicl.frame import overlap_clusters
-from ipicl.frames_io import read_frame
+from ipicl.frames_io import derotate, read_frame
 from ipicl.pipeline import run_frames
 from ipicl.plots import model_image, write_png
 from ipicl.scattering.geometric import fringe_separation
@@ -49,6 +49,7 @@ from _host import cpu_name
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fj_ipi"
 SYSTEM_FILE = ROOT / "ipicl" / "data" / "systems" / "fj_ipi.toml"
+DEFAULT_OUT = ROOT / "bench" / "results" / "real_frames.md"
 #: Box trust interval (pixels): detected centres are within 2.6 px of the labels for 90 % of PIs
 #: (bench/results/detection.md).
 U_PX = 3.0
@@ -131,7 +132,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 PIs per frame, 2 noise PIs")
     ap.add_argument("--free-amplitude", action="store_true", help="fit each PI's brightness (FitSettings.free_amplitude)")
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "real_frames.md")
+    ap.add_argument("--no-roll", action="store_true",
+                    help="fit the frames as recorded (default: each frame turned by its measured fringe roll)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     if args.quick:
         args.per_frame, args.noise_pis, args.full_frame, args.snr = 2, 2, "", args.snr[:2]
@@ -146,11 +149,20 @@ def main(argv=None):
     rng = np.random.default_rng(args.seed)
     cpu0, wall0 = cpu_seconds(), time.perf_counter()
 
-    # 1. detection ----------------------------------------------------------------------------
-    det, images, chosen, det_rows = {}, {}, {}, []
+    # 1. roll and detection ---------------------------------------------------------------------
+    scratch = Path(tempfile.mkdtemp(prefix="ipicl-real-"))
+    det, images, chosen, det_rows, rolls, inputs = {}, {}, {}, [], {}, []
     for png in frames:
         img = read_frame(png)
         t0 = time.perf_counter()
+        rolls[png.stem] = 0.0
+        if not args.no_roll:
+            # the camera is rolled: the fringes are tilted against the model's columns
+            rolls[png.stem] = fringe_roll(img)
+            img = derotate(img, rolls[png.stem])
+            png = scratch / f"{png.stem}.npy"
+            np.save(png, img)
+        inputs.append(png)
         boxes = detect(img)
         dt = time.perf_counter() - t0
         images[png.stem], det[png.stem] = img, boxes
@@ -164,7 +176,7 @@ def main(argv=None):
     cpu_det = cpu_seconds() - cpu0
 
     # 2. fits through the batch pipeline --------------------------------------------------------
-    scratch = Path(tempfile.mkdtemp(prefix="ipicl-real-"))
+    frames = inputs
     t0 = time.perf_counter()
     run = run_frames(frames, system, boxes=[[det[p.stem][i] for i in chosen[p.stem]] for p in frames],
                      workers=args.workers, out=scratch / "fit", box_uncertainty_px=U_PX, sweeps=sweeps,
@@ -257,7 +269,9 @@ def main(argv=None):
     # pictures ----------------------------------------------------------------------------------------
     img_dir = ROOT / "docs" / "img"
     pictures = []
-    for key in [k for k in (args.full_frame, "000000") if k and rows_of.get(k)]:
+    # the docs show the default run's pictures: a variant (another --out) leaves them alone
+    shown = args.out.resolve() == DEFAULT_OUT.resolve()
+    for key in [k for k in (args.full_frame, "000000") if shown and k and rows_of.get(k)]:
         for kind in ("overlay", "residual"):
             src = scratch / "fit" / "pictures" / f"{key}_{kind}.png"
             if src.is_file():
@@ -271,7 +285,7 @@ def main(argv=None):
                         write_png(dst, np.asarray(im.convert("RGB")))
                 pictures.append((key, kind, dst))
 
-    write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settings, sweeps, pictures,
+    write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settings, sweeps, pictures, rolls,
                  dict(cpu_det=cpu_det, cpu_fit=cpu_fit, fit_wall=fit_wall, cpu_noise=cpu_noise,
                       noise_wall=noise_wall, cpu_total=cpu_total, wall_total=wall_total, n_noise=len(noisy_set),
                       noise_z_bound=sum("z" in q["row"]["message"].split(" on the bound")[0].split(", ")
@@ -280,7 +294,7 @@ def main(argv=None):
     print(f"wrote {args.out} ({cpu_total:.0f} s CPU, {wall_total:.0f} s wall)")
 
 
-def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settings, sweeps, pictures, t):
+def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settings, sweeps, pictures, rolls, t):
     q = lambda a, p: float(np.nanpercentile(a, p)) if len(a) else float("nan")  # noqa: E731
     n_fit = len(pis)
     n_good = sum(p["good"] for p in pis)
@@ -291,6 +305,7 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
     ssim = np.array([p["ssim"] for p in pis])
     fit_secs = np.array([p["row"]["seconds"] for p in pis])
     fdia = np.array([p["fdia"] for p in pis])
+    z_med = float(np.median([p["row"]["z"] for p in pis])) if pis else 6e-3
     lines = [
         "# Real-frame checks (fj_ipi droplet frames)",
         "",
@@ -299,8 +314,13 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
         f"{platform.python_version()}, numpy {np.__version__}",
         f"- Command: `PYTHONPATH=. python bench/real_frames.py {shlex.join(sys.argv[1:])}`".rstrip("` ") + "` (from the "
         "repository root)",
-        "- System: `ipicl/data/systems/fj_ipi.toml` (wavelength, pixel pitch, aperture and sensor distance "
-        "are ASSUMED: absolute d and z are not measurements; frequencies are)",
+        "- System: `ipicl/data/systems/fj_ipi.toml` (wavelength and pixel pitch ASSUMED, aperture and "
+        "sensor distance chosen to match the recorded PIs' shape: absolute d and z are not "
+        "measurements; frequencies are)",
+        ("- Roll: none (frames fitted as recorded)" if not any(rolls.values()) else
+         "- Roll: each frame turned by its measured fringe roll (`ipicl.detect.fringe_roll`, then "
+         "`ipicl.frames_io.derotate`; what `ipicl fit --roll auto` does) before detection and fits: "
+         + ", ".join(f"{k} {np.degrees(v):.2f} deg" for k, v in rolls.items())),
         "- Detection: `detect(image)`, default settings. Fits: `ipicl.pipeline.run_frames` with "
         f"{args.workers} local processes, box uncertainty {U_PX:g} px, sweeps={sweeps}, "
         f"{', '.join(f'{k}={v}' for k, v in settings.items())}, other settings default (polish on, "
@@ -360,16 +380,33 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
     lines += [
         f"Parameters on their bound (at_bound PIs): {', '.join(f'{k} {v}' for k, v in on_bound.items())}. "
         f"z is bounded by the box diameter +-{U_PX:g} px (about "
-        f"+-{U_PX * 1e6 * float(system.dz_per_pixel(6e-3)):.0f} um at z = 6 mm).",
+        f"+-{U_PX * 1e6 * float(system.dz_per_pixel(z_med)):.0f} um at the median fitted z, "
+        f"{z_med * 1e3:.1f} mm).",
         "",
-        "Reading: under the assumed system the rendered PI is the lens-shaped overlap of two glare-point "
-        "discs offset along x, with soft, ringing edges and vertical fringes; the recorded PIs are "
-        "sharp-edged full discs with slightly tilted fringes. The model cannot match them pixel by "
-        "pixel (R^2 near 0), and the position (mostly y) and z (which sets the PI size) run to their "
-        "bounds. This is a mismatch of "
-        "the assumed optics (aperture, defocus, wavelength, pixel pitch are not published), not of "
-        "detection; the fringe frequency, which does not depend on those assumptions in the same "
-        "way, is what the next section compares.",
+        "By the detector's score of the PI (clear PIs have a rim seen over at least half their circle):",
+        "",
+        "| PIs | n | R^2 median | R^2 p90 | good residual | fringes reproduced | ok / at_bound / low_signal |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, sel in (("score >= 0.5", lambda p: p["row"]["box_score"] >= 0.5), ("score < 0.5", lambda p: p["row"]["box_score"] < 0.5)):
+        grp = [p for p in pis if sel(p)]
+        if not grp:
+            continue
+        rr = np.array([p["r2"] for p in grp])
+        st = [p["row"]["status"] for p in grp]
+        lines.append(f"| {name} | {len(grp)} | {q(rr, 50):.2f} | {q(rr, 90):.2f} | {sum(p['good'] for p in grp)} | "
+                     f"{sum(p['fringes'] for p in grp)} | {st.count('ok')} / {st.count('at_bound')} / "
+                     f"{st.count('low_signal')} |")
+    lines += [
+        "",
+        "Reading: the PIs' geometry is matched (full discs of the right size, the clear PIs fitted "
+        "`ok`), their pixels much less: the residual pictures show fringe-scale stripes inside the "
+        "bright PIs, where the recorded fringe contrast and phase vary across the disc and the rim is "
+        "brighter than the model's (the camera's and the droplet's detail, not modelled), and a dim "
+        "PI's pixel variance is mostly camera noise, which bounds its R^2 well below 1 however good "
+        "the fit. The fringe frequency, which sets the size, is what the next section compares."
+        + ("" if any(rolls.values()) else " Fitted as recorded, the frames' tilted fringes (a camera "
+           "roll, see `--roll`) cannot be matched by the model's vertical ones."),
         "",
         "## Fringe frequency: InvP vs FFT+BB on isolated PIs",
         "",
@@ -421,7 +458,8 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
             what = ("fitted PIs (circle: brightest glare-point disc, label d and z under the assumed system; "
                     "green ok, yellow at_bound, magenta poor_fit) over the detected boxes (cyan)"
                     if kind == "overlay" else "observed | rendered model | residual")
-            lines.append(f"![{key} {kind}](../../docs/img/{path.name}) frame {key}: {what}")
+            turned = f" (turned by its roll, {np.degrees(rolls[key]):.2f} deg)" if rolls.get(key) else ""
+            lines.append(f"![{key} {kind}](../../docs/img/{path.name}) frame {key}{turned}: {what}")
             lines.append("")
     args.out.write_text("\n".join(lines).rstrip() + "\n")
 

@@ -360,3 +360,21 @@ def test_real_frames_f1():
     precision, recall = tp / n_det, tp / n_gt
     f1 = 2 * precision * recall / (precision + recall)
     assert f1 >= REAL_F1_MIN, f"F1 {f1:.3f} (P {precision:.3f}, R {recall:.3f})"
+
+
+def test_real_frames_fringe_roll():
+    """The fj_ipi camera is rolled: every frame's fringes are tilted by the same 6.5-7.6 degrees,
+    and one derotation removes the tilt (bench/results/real_frames.md)."""
+    if not DATA.is_dir() or not sorted(DATA.glob("*.png")):
+        pytest.skip(f"fj_ipi frames not found under {DATA} (shared data not checked out)")
+    import imageio.v3 as iio
+
+    from ipicl.detect import fringe_roll
+    from ipicl.frames_io import derotate
+
+    img = iio.imread(DATA / "000003.png").astype(float)
+    boxes = detect(img)
+    angle = np.degrees(fringe_roll(img, boxes))
+    assert 6.0 < angle < 8.0
+    turned = derotate(img, np.radians(angle))
+    assert abs(np.degrees(fringe_roll(turned))) < 0.5
