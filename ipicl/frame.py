@@ -446,6 +446,17 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 if fit.status != "failed":
                     coupling[i] = prob.coupling(est[i])
     live = [i for i in cluster if est.get(i) is not None and fits[i].status != "failed"]
+    if st.polish and len(cluster) == 1 and live and fits[live[0]].status in ("at_bound", "poor_fit"):
+        # a lone particle on a bound is often in a wrong diameter basin (x then runs to its bound
+        # to follow the glare points' offset, which grows with d): screen the basins again
+        # where it ended, and keep the refit if it explains the snippet better
+        i = live[0]
+        old = fits[i]
+        prob = problem(i)
+        prob.evals = old.evaluations
+        fit = _solve(prob, st, time.perf_counter() - old.seconds, start=est[i], refine_only=True, rescreen=True)
+        if fit.status != "failed" and fit.mismatch["residual"] < old.mismatch["residual"]:
+            fits[i], est[i] = fit, np.array([fit.x, fit.y, fit.z, fit.d])
     if st.polish and 2 <= len(live) <= joint_max:
         tj = time.perf_counter()
         joint = _Joint(img, system, boxes, live, coupling, st, u)

@@ -290,3 +290,16 @@ def test_valley_z_keeps_the_fringe_frequency():
     ratio = abs(float(system.b_tot(z_new))) / abs(float(system.b_tot(z)))
     assert z_new != z
     assert abs(ratio - 1.01) < 1e-4
+
+
+def test_lone_particle_on_a_bound_gets_its_basins_screened_again():
+    # table 2 protocol frame (seed 740, noise 0.001, +-1 px boxes): particle 12 is alone; the
+    # global diameter search at its box picks a basin 105 um off, x runs to its bound to follow
+    # the glare points, and the basins screened again where the fit ended hold the right one
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=740, noise_var=0.001)
+    err = np.random.default_rng(741).uniform(-1, 1, (20, 3))[12]
+    col, row = system.to_pixels(truth.x, truth.y, truth.z, img.shape)
+    box = ipicl.Box(col[12] + err[0], row[12] + err[1], system.d_pi(truth.z[12]) / system.pixel_pitch + err[2])
+    res = ipicl.fit_frame(img, system, [box])
+    assert abs(res.particles.d[0] - truth.d[12]) < 2e-6
