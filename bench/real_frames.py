@@ -388,8 +388,8 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
         "| PIs | n | R^2 median | R^2 p90 | good residual | fringes reproduced | ok / at_bound / low_signal |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, sel in (("score >= 0.5", lambda p: p["row"]["box_score"] >= 0.5), ("score < 0.5", lambda p: p["row"]["box_score"] < 0.5)):
-        grp = [p for p in pis if sel(p)]
+    for name, clear in (("score >= 0.5", True), ("score < 0.5", False)):
+        grp = [p for p in pis if (p["row"]["box_score"] >= 0.5) == clear]
         if not grp:
             continue
         rr = np.array([p["r2"] for p in grp])

@@ -352,8 +352,9 @@ def _joint_branches(joint, start, beta, hops=3, rounds=2):
     fringe frequency) with its neighbours where they then were; with the neighbours refined
     together (:func:`_joint_lm`) the choice is made again: each particle in turn tries the next
     branch on each side, its own and its overlapping neighbours' parameters refitted (a neighbour
-    may have leant towards the wrong branch), walking on while that lowers the residual of the cluster's window, up to ``hops``
-    branches; the round repeats, up to ``rounds`` times, while a branch changed.
+    may have leant towards the wrong branch), walking on while that lowers the residual of the
+    cluster's window, up to ``hops`` branches; the round repeats, up to ``rounds`` times, while a
+    branch changed.
 
     Returns (estimates (N, 4), couplings (N,), residual).
     """

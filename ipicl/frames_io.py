@@ -235,11 +235,7 @@ def derotated_pixels(col, row, angle, shape):
     >>> round(float(c), 6), round(float(r), 6)
     (20.0, 10.0)
     """
-    mat = _roll_matrix(_check_angle(angle))
-    c = _centre(shape)
-    p = np.stack([np.asarray(row, dtype=float), np.asarray(col, dtype=float)])
-    q = np.tensordot(mat.T, p - c.reshape((2,) + (1,) * (p.ndim - 1)), axes=1) + c.reshape((2,) + (1,) * (p.ndim - 1))
-    return q[1], q[0]
+    return _turn(col, row, _roll_matrix(_check_angle(angle)).T, shape)
 
 
 def original_pixels(col, row, angle, shape):
@@ -253,8 +249,13 @@ def original_pixels(col, row, angle, shape):
     >>> round(float(c), 6), round(float(r), 6)
     (30.0, 20.0)
     """
-    mat = _roll_matrix(_check_angle(angle))
+    return _turn(col, row, _roll_matrix(_check_angle(angle)), shape)
+
+
+def _turn(col, row, mat, shape):
+    """(col, row) moved by the (row, col) matrix ``mat`` about the frame centre."""
     c = _centre(shape)
     p = np.stack([np.asarray(row, dtype=float), np.asarray(col, dtype=float)])
-    q = np.tensordot(mat, p - c.reshape((2,) + (1,) * (p.ndim - 1)), axes=1) + c.reshape((2,) + (1,) * (p.ndim - 1))
+    c = c.reshape((2,) + (1,) * (p.ndim - 1))
+    q = np.tensordot(mat, p - c, axes=1) + c
     return q[1], q[0]

@@ -185,8 +185,8 @@ def fit_one_frame(task):
         file path; or a list of Box), ``detection`` (keyword arguments of
         :func:`ipicl.detect.detect`), ``box_uncertainty_px``, ``sweeps``, ``settings`` (fields of
         :class:`ipicl.fit.FitSettings`), ``device``, ``pictures`` (bool), ``max_side``, and
-        optionally ``roll`` (see :func:`fit_frames`) and ``cluster_workers`` (processes for the frame's overlap clusters, numpy backend
-        only: ``fit_frame(workers=...)``).
+        optionally ``roll`` (see :func:`fit_frames`) and ``cluster_workers`` (processes for the
+        frame's overlap clusters, numpy backend only: ``fit_frame(workers=...)``).
 
     Returns
     -------
