@@ -23,6 +23,7 @@ Writes bench/results/real_frames.md and docs/img/real_*.png. Run from the reposi
 """
 
 import argparse
+import dataclasses
 import datetime
 import platform
 import resource
@@ -39,7 +40,7 @@ from ipicl import Box, Particles, render
 from ipicl.baseline import fft_bb
 from ipicl.detect import detect, fringe_roll
 from ipicl.frame import overlap_clusters
-from ipicl.frames_io import derotate, read_frame
+from ipicl.frames_io import derotate, derotated_pixels, read_frame
 from ipicl.pipeline import run_frames
 from ipicl.plots import model_image, write_png
 from ipicl.scattering.geometric import fringe_separation
@@ -156,14 +157,18 @@ def main(argv=None):
         img = read_frame(png)
         t0 = time.perf_counter()
         rolls[png.stem] = 0.0
+        boxes = detect(img)
         if not args.no_roll:
-            # the camera is rolled: the fringes are tilted against the model's columns
-            rolls[png.stem] = fringe_roll(img)
-            img = derotate(img, rolls[png.stem])
+            # the camera is rolled: the fringes are tilted against the model's columns. As in
+            # `ipicl fit --roll auto`: detected on the recorded frame, boxes moved with the turn
+            rolls[png.stem] = fringe_roll(img, boxes)
+            cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], rolls[png.stem],
+                                          img.shape, expand=True)
+            boxes = [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
+            img = derotate(img, rolls[png.stem], expand=True)
             png = scratch / f"{png.stem}.npy"
             np.save(png, img)
         inputs.append(png)
-        boxes = detect(img)
         dt = time.perf_counter() - t0
         images[png.stem], det[png.stem] = img, boxes
         if png.stem == args.full_frame:
@@ -319,7 +324,8 @@ def write_report(args, system, det_rows, per_frame, pis, iso, noise_rows, settin
         "measurements; frequencies are)",
         ("- Roll: none (frames fitted as recorded)" if not any(rolls.values()) else
          "- Roll: each frame turned by its measured fringe roll (`ipicl.detect.fringe_roll`, then "
-         "`ipicl.frames_io.derotate`; what `ipicl fit --roll auto` does) before detection and fits: "
+         "`ipicl.frames_io.derotate`, the detected boxes moved with it; what `ipicl fit --roll auto` does) "
+         "before the fits: "
          + ", ".join(f"{k} {np.degrees(v):.2f} deg" for k, v in rolls.items())),
         "- Detection: `detect(image)`, default settings. Fits: `ipicl.pipeline.run_frames` with "
         f"{args.workers} local processes, box uncertainty {U_PX:g} px, sweeps={sweeps}, "

@@ -597,7 +597,8 @@ errors of --box-error-px, standing in for a detector).""")
     g.add_argument("--roll", metavar="DEG_OR_auto",
                    help="camera roll: turn each frame so its fringes run along the columns, as the model's do; "
                         "an angle (deg, of the direction across the recorded fringes from +x towards +y) or "
-                        "'auto' to measure it per frame (the fj_ipi frames need about 7 deg)")
+                        "'auto' to measure it per frame; boxes are found on the frame as recorded and moved with it "
+                        "(the fj_ipi frames need about 7 deg)")
     g = p.add_argument_group("inverse problem")
     g.add_argument("--d-range-um", type=float, nargs=2, metavar=("DMIN", "DMAX"),
                    help="diameter search interval (um, default 20 300)")

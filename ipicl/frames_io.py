@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_frame", "frame_paths", "derotate", "derotated_pixels", "original_pixels", "FRAME_SUFFIXES"]
+__all__ = ["read_frame", "frame_paths", "derotate", "derotated_pixels", "original_pixels", "turned_shape",
+           "FRAME_SUFFIXES"]
 
 #: File name endings taken as frames when a folder is given (case-insensitive).
 FRAME_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".npy")
@@ -157,7 +158,38 @@ def _centre(shape):
     return (np.asarray(shape[:2], dtype=float) - 1.0) / 2.0
 
 
-def derotate(image, angle):
+def turned_shape(shape, angle, expand=False):
+    """Shape of the frame :func:`derotate` makes from a frame of ``shape``.
+
+    Parameters
+    ----------
+    shape : (int, int)
+        The original frame's shape (rows, cols).
+    angle : float
+        The turn (rad), in [-pi/2, pi/2].
+    expand : bool
+        As given to :func:`derotate`: hold the whole turned frame (no recorded pixel lost);
+        otherwise the shape is ``shape``.
+
+    Returns
+    -------
+    (int, int)
+
+    Examples
+    --------
+    >>> turned_shape((100, 200), np.pi / 2, expand=True)
+    (200, 100)
+    """
+    rows, cols = (int(v) for v in shape[:2])
+    angle = _check_angle(angle)
+    if not expand or angle == 0.0:
+        return rows, cols
+    c, s = abs(np.cos(angle)), abs(np.sin(angle))
+    # 1e-9: a right angle's cos is 6e-17, not 0
+    return (int(np.ceil(rows * c + cols * s - 1e-9)), int(np.ceil(cols * c + rows * s - 1e-9)))
+
+
+def derotate(image, angle, expand=False):
     """The frame turned about its centre so that a direction at ``angle`` becomes the +x axis.
 
     The forward model puts the scattering plane along the pixel rows (fringes along the
@@ -173,10 +205,13 @@ def derotate(image, angle):
     angle : float
         Angle (rad) of the original frame's direction that becomes +x (along the rows), measured
         from +x towards +y (down the rows); in [-pi/2, pi/2].
+    expand : bool
+        Enlarge the frame to hold all of the turned one (:func:`turned_shape`), so that no PI
+        near a corner is cut off; the centre, the optical axis, stays the centre.
 
     Returns
     -------
-    ndarray of shape (M, N), float64
+    ndarray of shape (M, N), or ``turned_shape`` with ``expand``, float64
 
     Raises
     ------
@@ -200,9 +235,9 @@ def derotate(image, angle):
     if angle == 0.0:
         return img.copy()
     mat = _roll_matrix(angle)
-    c = _centre(img.shape)
-    return ndi.affine_transform(img, mat, offset=c - mat @ c, order=3, mode="constant",
-                                cval=float(np.median(img)))
+    out_shape = turned_shape(img.shape, angle, expand)
+    return ndi.affine_transform(img, mat, offset=_centre(img.shape) - mat @ _centre(out_shape),
+                                output_shape=out_shape, order=3, mode="constant", cval=float(np.median(img)))
 
 
 def _check_angle(angle):
@@ -212,7 +247,7 @@ def _check_angle(angle):
     return angle
 
 
-def derotated_pixels(col, row, angle, shape):
+def derotated_pixels(col, row, angle, shape, expand=False):
     """Pixel coordinates in the frame made by :func:`derotate` of points (col, row) of the original.
 
     Parameters
@@ -222,7 +257,9 @@ def derotated_pixels(col, row, angle, shape):
     angle : float
         The angle given to :func:`derotate` (rad).
     shape : (int, int)
-        Frame shape (rows, cols).
+        The original frame's shape (rows, cols).
+    expand : bool
+        As given to :func:`derotate`.
 
     Returns
     -------
@@ -235,13 +272,13 @@ def derotated_pixels(col, row, angle, shape):
     >>> round(float(c), 6), round(float(r), 6)
     (20.0, 10.0)
     """
-    return _turn(col, row, _roll_matrix(_check_angle(angle)).T, shape)
+    return _turn(col, row, _roll_matrix(_check_angle(angle)).T, shape, turned_shape(shape, angle, expand))
 
 
-def original_pixels(col, row, angle, shape):
+def original_pixels(col, row, angle, shape, expand=False):
     """Pixel coordinates in the original frame of points (col, row) of the derotated one.
 
-    The inverse of :func:`derotated_pixels`.
+    The inverse of :func:`derotated_pixels` (same arguments; ``shape`` is the original frame's).
 
     Examples
     --------
@@ -249,13 +286,13 @@ def original_pixels(col, row, angle, shape):
     >>> round(float(c), 6), round(float(r), 6)
     (30.0, 20.0)
     """
-    return _turn(col, row, _roll_matrix(_check_angle(angle)), shape)
+    return _turn(col, row, _roll_matrix(_check_angle(angle)), turned_shape(shape, angle, expand), shape)
 
 
-def _turn(col, row, mat, shape):
-    """(col, row) moved by the (row, col) matrix ``mat`` about the frame centre."""
-    c = _centre(shape)
+def _turn(col, row, mat, shape_from, shape_to):
+    """(col, row) of a frame of ``shape_from`` moved by the (row, col) matrix ``mat`` about its
+    centre, into a frame of ``shape_to`` with the same centre."""
     p = np.stack([np.asarray(row, dtype=float), np.asarray(col, dtype=float)])
-    c = c.reshape((2,) + (1,) * (p.ndim - 1))
-    q = np.tensordot(mat, p - c, axes=1) + c
+    lead = (2,) + (1,) * (p.ndim - 1)
+    q = np.tensordot(mat, p - _centre(shape_from).reshape(lead), axes=1) + _centre(shape_to).reshape(lead)
     return q[1], q[0]

@@ -214,44 +214,35 @@ def fit_one_frame(task):
         st = FitSettings(**settings)
         system = task["system"]
         image = read_frame(task["path"])
-        roll = task.get("roll")
-        if roll is not None and roll != "auto":
-            # the model's fringes run along the columns: turn a rolled camera's frame to match
-            out["roll"] = float(roll)
-            image = derotate(image, out["roll"])
         t1 = time.perf_counter()
         out["seconds"]["read"] = t1 - t0
         stage = "detect"
         spec = task["boxes"]
-        det = dict(task["detection"])
-
-        def detected():
-            found = detect(image, system if "z_range_m" in det else None, **det)
-            if not found:
-                raise ValueError("no particle image found by the detector (see the detection settings)")
-            return found
-
         if spec is None:
-            boxes = detected()
+            det = dict(task["detection"])
+            boxes = detect(image, system if "z_range_m" in det else None, **det)
+            if not boxes:
+                raise ValueError("no particle image found by the detector (see the detection settings)")
         elif isinstance(spec, (str, Path)):
             boxes = _read_boxes(spec)
             if not boxes:
                 raise ValueError(f"boxes file {spec} holds no box")
         else:
             boxes = list(spec)
-        if roll == "auto":
-            # measured on the PIs as recorded, then the frame is turned and searched again
+        roll = task.get("roll")
+        if roll is not None:
+            # the model's fringes run along the columns: turn a rolled camera's frame to match.
+            # The boxes are found (or given) on the frame as recorded, whose grey levels and
+            # noise the detector's statistics expect, and moved with it.
             stage = "roll"
-            out["roll"] = fringe_roll(image, boxes)
-            image = derotate(image, out["roll"])
-            stage = "detect"
-            if spec is None:
-                boxes = detected()
-        if spec is not None and out["roll"]:
-            # given boxes are in the recorded frame's pixels
-            cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], out["roll"],
-                                          image.shape)
-            boxes = [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
+            out["roll"] = fringe_roll(image, boxes) if roll == "auto" else float(roll)
+            if out["roll"]:
+                # enlarged to hold all of the recorded frame: no box near a corner falls outside
+                recorded_shape = image.shape
+                cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], out["roll"],
+                                              recorded_shape, expand=True)
+                boxes = [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
+                image = derotate(image, out["roll"], expand=True)
         out["n_boxes"] = len(boxes)
         t2 = time.perf_counter()
         out["seconds"]["detect"] = t2 - t1
@@ -278,7 +269,7 @@ def fit_one_frame(task):
             # the table's pixel coordinates are the recorded frame's (the pictures show the turned one)
             for a, b in (("col", "row"), ("box_col", "box_row")):
                 cols, rows = original_pixels([r[a] for r in out["rows"]], [r[b] for r in out["rows"]], out["roll"],
-                                             image.shape)
+                                             recorded_shape, expand=True)
                 for r, c, w in zip(out["rows"], cols, rows):
                     r[a], r[b] = float(c), float(w)
     except Exception as exc:  # a bad frame is reported and the batch goes on
@@ -695,12 +686,15 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     roll : None, "auto" or float, optional
         Roll of the camera about its optical axis: the angle (rad, in [-pi/2, pi/2], from +x
         towards +y) of the direction across the recorded fringes. The model's fringes run
-        along the columns, so each frame is first turned by this angle
-        (:func:`ipicl.frames_io.derotate`); ``"auto"`` measures it per frame
-        (:func:`ipicl.detect.fringe_roll`). Detection and fit work on the turned frame, whose
-        axes are the system's x, y; the table's pixel coordinates (``col``, ``row``,
-        ``box_*``; given boxes too) are the recorded frame's, the pictures show the turned
-        frame, and ``run.json`` records each frame's angle. None (default): no turn.
+        along the columns, so each frame is turned by this angle before the fit, enlarged to
+        hold all of it (:func:`ipicl.frames_io.derotate`, ``expand=True``); ``"auto"``
+        measures it per frame on its boxes (:func:`ipicl.detect.fringe_roll`). The boxes are found (or given) on the frame as
+        recorded and moved with the turn: the detector's statistics expect the camera's grey
+        levels (on the turned, interpolated fj_ipi frames its F1 drops from 0.866 to 0.820).
+        The fit works on the turned frame, whose axes are the system's x, y; the table's
+        pixel coordinates (``col``, ``row``, ``box_*``) are the recorded frame's, the pictures
+        show the turned frame, and ``run.json`` records each frame's angle. None (default):
+        no turn.
     **settings
         Fields of :class:`ipicl.fit.FitSettings` (e.g. ``d_range=(20e-6, 300e-6)``,
         ``polish=False``, ``ensemble=0``).

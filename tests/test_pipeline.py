@@ -291,14 +291,18 @@ def test_derotate_and_pixel_maps_agree():
     from ipicl.frames_io import derotate, derotated_pixels, original_pixels
 
     img = np.zeros((61, 80))
-    img[12, 57] = 1.0
     a = np.radians(25.0)
-    out = derotate(img, a)
-    c, r = derotated_pixels(57.0, 12.0, a, img.shape)
-    peak = np.unravel_index(np.argmax(out), out.shape)
-    assert abs(peak[0] - r) < 0.75 and abs(peak[1] - c) < 0.75
-    back = original_pixels(c, r, a, img.shape)
-    np.testing.assert_allclose(back, (57.0, 12.0), atol=1e-12)
+    for expand, (row0, col0) in ((False, (12, 57)), (True, (2, 77))):
+        # with expand even a corner pixel stays in the turned frame
+        img[:] = 0.0
+        img[row0, col0] = 1.0
+        out = derotate(img, a, expand=expand)
+        assert out.shape == ((90, 99) if expand else img.shape)
+        c, r = derotated_pixels(col0, row0, a, img.shape, expand=expand)
+        peak = np.unravel_index(np.argmax(out), out.shape)
+        assert abs(peak[0] - r) < 0.75 and abs(peak[1] - c) < 0.75
+        back = original_pixels(c, r, a, img.shape, expand=expand)
+        np.testing.assert_allclose(back, (col0, row0), atol=1e-12)
     np.testing.assert_array_equal(derotate(img, 0.0), img)
     with pytest.raises(ValueError, match="angle"):
         derotate(img, 2.0)
@@ -322,6 +326,7 @@ def test_fringe_roll_measures_the_tilt_of_rendered_fringes(frames):
 
 
 def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
+    from ipicl.detect import detect
     from ipicl.frames_io import derotate, original_pixels
 
     paths, truths = frames
@@ -342,5 +347,11 @@ def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
     assert t["mismatch_residual"] < 0.5 * p["mismatch_residual"]
     assert abs(t["d"] - truth.d[0]) < 1e-6 and abs(t["z"] - truth.z[0]) < 5e-5
     assert abs(t["col"] - c_rec[0]) < 0.5 and abs(t["row"] - r_rec[0]) < 0.5
+    # detected on the recorded frame (its boxes, in its pixels, are the table's), then turned
+    rows = run_frames([path], SYSTEM, workers=1, box_uncertainty_px=1.5, roll="auto", **FAST).rows
+    recorded = detect(read_frame(path))
+    assert len(rows) == len(recorded)
+    for r, b in zip(rows, recorded):
+        assert abs(r["box_col"] - b.x_px) < 1e-9 and abs(r["box_row"] - b.y_px) < 1e-9
     with pytest.raises(ValueError, match="roll"):
         run_frames([path], SYSTEM, boxes=[[box]], workers=1, roll=3.0)
