@@ -428,7 +428,7 @@ def _parabola_offset(fm, f0, fp):
 def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
            threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
            min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE,
-           false_rate=DEFAULT_FALSE_RATE, research=DEFAULT_RESEARCH):
+           false_rate=DEFAULT_FALSE_RATE, research=DEFAULT_RESEARCH, roll=0.0):
     """Find the particle images (PIs) in one camera frame.
 
     Parameters
@@ -481,6 +481,10 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         along the fringe direction of the first-pass PIs), and if that step stands 5
         standard errors above the pixel noise. Default 0.8; ``None`` skips the second pass.
         In [0.1, 1].
+    roll : float, optional
+        Angle (rad) of the scattering plane's trace on the frame, from +x towards +y, in
+        [-pi/2, pi/2] (a rolled camera: :func:`fringe_roll`); the glare-point pairs (with a
+        system) are sought along it. Default 0: along the rows.
 
     Returns
     -------
@@ -518,6 +522,9 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         false_rate = _check_fraction("false_rate", false_rate, 0.01, 1.0)
     if research is not None:
         research = _check_fraction("research", research, 0.1, 1.0)
+    roll = float(roll)
+    if not (math.isfinite(roll) and abs(roll) <= math.pi / 2):
+        raise ValueError(f"roll must be in [-pi/2, pi/2] rad, got {roll!r}")
 
     q = _quantisation_step(img)
     span = float(np.ptp(img))
@@ -602,7 +609,7 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
             return _step_z(img, b, noise) >= _Z_MIN
         boxes = boxes[:n_first] + [b for b in boxes[n_first:] if passes(b)]
     if system is not None:
-        boxes = _drop_glare_partners(smooth, boxes)
+        boxes = _drop_glare_partners(smooth, boxes, roll)
     boxes = [_rim_radius(smooth, b) for b in boxes]
     return boxes
 
@@ -668,13 +675,14 @@ def fringe_roll(image, boxes=None):
     return angle
 
 
-def _drop_glare_partners(img, boxes):
+def _drop_glare_partners(img, boxes, roll=0.0):
     """``boxes`` without the dimmer disc of each pair that one particle's glare points make.
 
     A particle's PI is the union of one defocused disc per glare point: discs of the same
-    diameter (same depth), offset along the scattering plane (the sensor's x axis) by a
-    fraction of the particle's image. Of two boxes on the same row (within 2 px or 5 % of the
-    radius), of the same diameter (within 2 px or 5 %) and less than 1.5 radii apart, the one
+    diameter (same depth), offset along the scattering plane (the sensor's x axis, or the
+    direction at ``roll`` for a rolled camera) by a fraction of the particle's image. Of two
+    boxes on one line along it (within 2 px or 5 % of the radius), of the same diameter
+    (within 2 px or 5 %) and less than 1.5 radii apart along it, the one
     whose disc is dimmer (mean of the frame over 0.8 radii) is that particle's weaker glare
     point, not a particle of its own.
     """
@@ -690,12 +698,18 @@ def _drop_glare_partners(img, boxes):
         disc = np.hypot(yy - b.y_px, xx - b.x_px) <= r
         level.append(float(img[r0:r1, c0:c1][disc].mean()) if disc.any() else -np.inf)
     order = np.argsort(-np.array(level), kind="stable")
+    c, s = math.cos(roll), math.sin(roll)
     kept = []
     for i in order:
         b = boxes[i]
         tol = max(2.0, 0.05 * b.d_px)
-        if any(abs(b.y_px - k.y_px) <= tol and abs(b.d_px - k.d_px) <= tol
-               and abs(b.x_px - k.x_px) < 0.75 * (b.d_px + k.d_px) / 2 for k in kept):
+
+        def partner(k):
+            dx, dy = b.x_px - k.x_px, b.y_px - k.y_px
+            along, across = c * dx + s * dy, c * dy - s * dx
+            return (abs(across) <= tol and abs(b.d_px - k.d_px) <= tol
+                    and abs(along) < 0.75 * (b.d_px + k.d_px) / 2)
+        if any(partner(k) for k in kept):
             continue
         kept.append(b)
     keep = {id(b) for b in kept}

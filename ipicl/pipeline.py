@@ -218,24 +218,34 @@ def fit_one_frame(task):
         out["seconds"]["read"] = t1 - t0
         stage = "detect"
         spec = task["boxes"]
-        if spec is None:
-            det = dict(task["detection"])
-            boxes = detect(image, system if "z_range_m" in det else None, **det)
-            if not boxes:
+        det = dict(task["detection"])
+        roll = task.get("roll")
+
+        def detected(angle):
+            found = detect(image, system if "z_range_m" in det else None, roll=angle, **det)
+            if not found:
                 raise ValueError("no particle image found by the detector (see the detection settings)")
+            return found
+
+        if spec is None:
+            boxes = detected(roll if roll not in (None, "auto") else 0.0)
         elif isinstance(spec, (str, Path)):
             boxes = _read_boxes(spec)
             if not boxes:
                 raise ValueError(f"boxes file {spec} holds no box")
         else:
             boxes = list(spec)
-        roll = task.get("roll")
         if roll is not None:
             # the model's fringes run along the columns: turn a rolled camera's frame to match.
             # The boxes are found (or given) on the frame as recorded, whose grey levels and
             # noise the detector's statistics expect, and moved with it.
             stage = "roll"
             out["roll"] = fringe_roll(image, boxes) if roll == "auto" else float(roll)
+            if spec is None and roll == "auto" and "z_range_m" in det and out["roll"]:
+                # the glare-point pairs lie along the roll, now known
+                stage = "detect"
+                boxes = detected(out["roll"])
+                stage = "roll"
             if out["roll"]:
                 # enlarged to hold all of the recorded frame: no box near a corner falls outside
                 recorded_shape = image.shape
@@ -363,7 +373,8 @@ def _check_settings(settings, serial):
 def _check_detection(detection):
     from .detect import detect
 
-    allowed = [p for p in inspect.signature(detect).parameters if p not in ("image", "system")]
+    # the roll is the run's own setting (run_frames roll), given to the detector from there
+    allowed = [p for p in inspect.signature(detect).parameters if p not in ("image", "system", "roll")]
     unknown = sorted(set(detection) - set(allowed))
     if unknown:
         raise ValueError(f"detection: unknown setting(s) {unknown}; allowed: {allowed}")

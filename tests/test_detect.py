@@ -262,6 +262,7 @@ def test_noisy_bubble_frame_precision_and_recall():
     (np.zeros((32, 32)), {"false_rate": 0.0}, "false_rate"),
     (np.zeros((32, 32)), {"edge_tolerance": -1}, "edge_tolerance"),
     (np.zeros((32, 32)), {"research": 0.0}, "research"),
+    (np.zeros((32, 32)), {"roll": 2.0}, "roll"),
     (np.array([["a"] * 10] * 10), {}, "dtype"),
 ])
 def test_bad_input_raises(bad, kwargs, name):

@@ -353,5 +353,13 @@ def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
     assert len(rows) == len(recorded)
     for r, b in zip(rows, recorded):
         assert abs(r["box_col"] - b.x_px) < 1e-9 and abs(r["box_row"] - b.y_px) < 1e-9
+    # with the system, the bubble's weaker glare-point disc is paired along the measured roll,
+    # which along the rows it is not (its two discs differ by 3 px in row)
+    z_range = (2e-3, 2.8e-3)
+    assert len(detect(read_frame(path), SYSTEM, z_range_m=z_range)) == 2
+    rows = run_frames([path], SYSTEM, workers=1, box_uncertainty_px=1.5, roll="auto",
+                      detection={"z_range_m": z_range}, **FAST).rows
+    best = max(recorded, key=lambda b: b.score)  # the brighter glare disc is the one kept
+    assert len(rows) == 1 and abs(rows[0]["box_col"] - best.x_px) < 1 and abs(rows[0]["box_row"] - best.y_px) < 1
     with pytest.raises(ValueError, match="roll"):
         run_frames([path], SYSTEM, boxes=[[box]], workers=1, roll=3.0)
