@@ -23,7 +23,6 @@ Writes bench/results/real_frames.md and docs/img/real_*.png. Run from the reposi
 """
 
 import argparse
-import dataclasses
 import datetime
 import platform
 import resource
@@ -40,7 +39,7 @@ from ipicl import Box, Particles, render
 from ipicl.baseline import fft_bb
 from ipicl.detect import detect, fringe_roll
 from ipicl.frame import overlap_clusters
-from ipicl.frames_io import derotate, derotated_pixels, read_frame
+from ipicl.frames_io import derotate, derotated_boxes, read_frame
 from ipicl.pipeline import run_frames
 from ipicl.plots import model_image, write_png
 from ipicl.scattering.geometric import fringe_separation
@@ -162,9 +161,7 @@ def main(argv=None):
             # the camera is rolled: the fringes are tilted against the model's columns. As in
             # `ipicl fit --roll auto`: detected on the recorded frame, boxes moved with the turn
             rolls[png.stem] = fringe_roll(img, boxes)
-            cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], rolls[png.stem],
-                                          img.shape, expand=True)
-            boxes = [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
+            boxes = derotated_boxes(boxes, rolls[png.stem], img.shape, expand=True)
             img = derotate(img, rolls[png.stem], expand=True)
             png = scratch / f"{png.stem}.npy"
             np.save(png, img)

@@ -50,6 +50,7 @@ from scipy import ndimage as ndi
 from scipy import special
 
 from .box import Box
+from .frames_io import _check_angle
 
 __all__ = ["detect", "fringe_roll", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
 
@@ -481,10 +482,11 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         along the fringe direction of the first-pass PIs), and if that step stands 5
         standard errors above the pixel noise. Default 0.8; ``None`` skips the second pass.
         In [0.1, 1].
-    roll : float, optional
+    roll : float or "auto", optional
         Angle (rad) of the scattering plane's trace on the frame, from +x towards +y, in
-        [-pi/2, pi/2] (a rolled camera: :func:`fringe_roll`); the glare-point pairs (with a
-        system) are sought along it. Default 0: along the rows.
+        [-pi/2, pi/2] (a rolled camera); the glare-point pairs (with a system) are sought along
+        it. ``"auto"``: along the :func:`fringe_roll` of the PIs found. Default 0: along the
+        rows.
 
     Returns
     -------
@@ -522,9 +524,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         false_rate = _check_fraction("false_rate", false_rate, 0.01, 1.0)
     if research is not None:
         research = _check_fraction("research", research, 0.1, 1.0)
-    roll = float(roll)
-    if not (math.isfinite(roll) and abs(roll) <= math.pi / 2):
-        raise ValueError(f"roll must be in [-pi/2, pi/2] rad, got {roll!r}")
+    if not (isinstance(roll, str) and roll == "auto"):
+        roll = _check_angle(roll, "roll")
 
     q = _quantisation_step(img)
     span = float(np.ptp(img))
@@ -609,6 +610,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
             return _step_z(img, b, noise) >= _Z_MIN
         boxes = boxes[:n_first] + [b for b in boxes[n_first:] if passes(b)]
     if system is not None:
+        if roll == "auto":
+            roll = fringe_roll(img, boxes) if boxes else 0.0
         boxes = _drop_glare_partners(smooth, boxes, roll)
     boxes = [_rim_radius(smooth, b) for b in boxes]
     return boxes
@@ -623,7 +626,8 @@ def fringe_roll(image, boxes=None):
     shifts the fringes of a 60-pixel PI by most of a period from its top to its bottom and no
     fit can match them. The angle is the dominant direction of the sum of the PIs' gradient
     structure tensors (Gaussian derivatives of sigma 1 pixel), each normalised to unit trace so
-    that bright PIs do not outvote dim ones. Pass it to :func:`ipicl.frames_io.derotate` to turn the frame back.
+    that bright PIs do not outvote dim ones. Pass it to :func:`ipicl.frames_io.derotate` to turn
+    the frame back.
 
     Parameters
     ----------

@@ -404,6 +404,10 @@ def _joint_spread(joint, est):
     return np.sqrt(np.abs(np.diag(cov))).reshape(n, 4)
 
 
+#: Statuses after which a particle's diameter basins are screened again where its fit ended.
+_DOUBTFUL = ("at_bound", "poor_fit")
+
+
 def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
     """The sweeps and the joint polish of one overlap cluster.
 
@@ -446,17 +450,22 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 est[i] = np.array([fit.x, fit.y, fit.z, fit.d])
                 if fit.status != "failed":
                     coupling[i] = prob.coupling(est[i])
-    live = [i for i in cluster if est.get(i) is not None and fits[i].status != "failed"]
-    if st.polish and len(cluster) == 1 and live and fits[live[0]].status in ("at_bound", "poor_fit"):
-        # a lone particle on a bound is often in a wrong diameter basin (x then runs to its bound
-        # to follow the glare points' offset, which grows with d): screen the basins again
-        # where it ended, and keep the refit if it explains the snippet better
-        i = live[0]
-        old = fits[i]
+    def rescreened(i):
+        """Particle i refitted from its estimate with its diameter basins screened again there,
+        the others in place (evaluations and time carried on from its fit)."""
         prob = problem(i)
-        prob.evals = old.evaluations
-        fit = _solve(prob, st, time.perf_counter() - old.seconds, start=est[i], refine_only=True, rescreen=True)
-        if fit.status != "failed" and fit.mismatch["residual"] < old.mismatch["residual"]:
+        prob.evals = fits[i].evaluations
+        fit = _solve(prob, st, time.perf_counter() - fits[i].seconds, start=est[i], refine_only=True, rescreen=True)
+        return prob, fit
+
+    live = [i for i in cluster if est.get(i) is not None and fits[i].status != "failed"]
+    if st.polish and len(cluster) == 1 and live and fits[live[0]].status in _DOUBTFUL:
+        # a lone particle on a bound is often in a wrong diameter basin (x then runs to its bound
+        # to follow the glare points' offset, which grows with d): keep the re-screen if it
+        # explains the snippet better
+        (i,) = live
+        _, fit = rescreened(i)
+        if fit.status != "failed" and fit.mismatch["residual"] < fits[i].mismatch["residual"]:
             fits[i], est[i] = fit, np.array([fit.x, fit.y, fit.z, fit.d])
     if st.polish and 2 <= len(live) <= joint_max:
         tj = time.perf_counter()
@@ -483,7 +492,7 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
         # place, and the result kept where the cluster's residual drops. Not a low_signal one:
         # the data barely show it, and at the paper's noise most particles are (table 2: 88 of
         # 200), where re-screening them too cost 8 % more time for no clear gain
-        doubtful = [i for i in live if fits[i].status in ("at_bound", "poor_fit")]
+        doubtful = [i for i in live if fits[i].status in _DOUBTFUL]
         if doubtful:
             tr = time.perf_counter()
             saved = [dict(est), dict(fits), dict(coupling)]
@@ -491,8 +500,7 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
             f_before = joint.residual(np.array([est[i] for i in live]).ravel())
             moved = False
             for i in doubtful:
-                prob = problem(i)
-                fit = _solve(prob, st, time.perf_counter(), start=est[i], refine_only=True, rescreen=True)
+                prob, fit = rescreened(i)
                 if fit.status != "failed" and abs(fit.d - est[i][3]) > 1e-6:
                     est[i], fits[i], moved = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
                     coupling[i] = prob.coupling(est[i])

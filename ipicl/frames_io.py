@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_frame", "frame_paths", "derotate", "derotated_pixels", "original_pixels", "turned_shape",
-           "FRAME_SUFFIXES"]
+__all__ = ["read_frame", "frame_paths", "derotate", "derotated_pixels", "derotated_boxes", "original_pixels",
+           "turned_shape", "FRAME_SUFFIXES"]
 
 #: File name endings taken as frames when a folder is given (case-insensitive).
 FRAME_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".npy")
@@ -240,10 +240,14 @@ def derotate(image, angle, expand=False):
                                 output_shape=out_shape, order=3, mode="constant", cval=float(np.median(img)))
 
 
-def _check_angle(angle):
-    angle = float(angle)
+def _check_angle(angle, name="angle"):
+    """``angle`` as a float; ValueError naming ``name`` unless finite and in [-pi/2, pi/2] rad."""
+    try:
+        angle = float(angle)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an angle in [-pi/2, pi/2] rad, got {angle!r}") from None
     if not (np.isfinite(angle) and abs(angle) <= np.pi / 2):
-        raise ValueError(f"angle must be finite and in [-pi/2, pi/2] rad, got {angle!r}")
+        raise ValueError(f"{name} must be finite and in [-pi/2, pi/2] rad, got {angle!r}")
     return angle
 
 
@@ -273,6 +277,34 @@ def derotated_pixels(col, row, angle, shape, expand=False):
     (20.0, 10.0)
     """
     return _turn(col, row, _roll_matrix(_check_angle(angle)).T, shape, turned_shape(shape, angle, expand))
+
+
+def derotated_boxes(boxes, angle, shape, expand=False):
+    """The boxes of a frame of ``shape``, moved into the frame :func:`derotate` makes of it.
+
+    Parameters
+    ----------
+    boxes : sequence of Box
+        Boxes in the original frame's pixels (their diameters do not change).
+    angle, shape, expand
+        As for :func:`derotated_pixels`.
+
+    Returns
+    -------
+    list of Box
+
+    Examples
+    --------
+    >>> from ipicl import Box
+    >>> (b,) = derotated_boxes([Box(30.0, 20.0, 8.0)], np.pi / 2, (41, 41))
+    >>> round(b.x_px, 6), round(b.y_px, 6), b.d_px
+    (20.0, 10.0, 8.0)
+    """
+    import dataclasses
+
+    boxes = list(boxes)
+    cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], angle, shape, expand)
+    return [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
 
 
 def original_pixels(col, row, angle, shape, expand=False):

@@ -199,7 +199,7 @@ def fit_one_frame(task):
     from .detect import detect, fringe_roll
     from .fit import FitSettings
     from .frame import fit_frame
-    from .frames_io import derotate, derotated_pixels, original_pixels, read_frame
+    from .frames_io import derotate, derotated_boxes, original_pixels, read_frame
 
     t0 = time.perf_counter()
     out = {"key": task["key"], "path": str(task["path"]), "status": "failed", "reason": "", "rows": [],
@@ -218,17 +218,13 @@ def fit_one_frame(task):
         out["seconds"]["read"] = t1 - t0
         stage = "detect"
         spec = task["boxes"]
-        det = dict(task["detection"])
         roll = task.get("roll")
-
-        def detected(angle):
-            found = detect(image, system if "z_range_m" in det else None, roll=angle, **det)
-            if not found:
-                raise ValueError("no particle image found by the detector (see the detection settings)")
-            return found
-
         if spec is None:
-            boxes = detected(roll if roll not in (None, "auto") else 0.0)
+            det = dict(task["detection"])
+            # with a system, the glare-point pairs are sought along the roll ("auto": measured)
+            boxes = detect(image, system if "z_range_m" in det else None, roll=0.0 if roll is None else roll, **det)
+            if not boxes:
+                raise ValueError("no particle image found by the detector (see the detection settings)")
         elif isinstance(spec, (str, Path)):
             boxes = _read_boxes(spec)
             if not boxes:
@@ -241,17 +237,10 @@ def fit_one_frame(task):
             # noise the detector's statistics expect, and moved with it.
             stage = "roll"
             out["roll"] = fringe_roll(image, boxes) if roll == "auto" else float(roll)
-            if spec is None and roll == "auto" and "z_range_m" in det and out["roll"]:
-                # the glare-point pairs lie along the roll, now known
-                stage = "detect"
-                boxes = detected(out["roll"])
-                stage = "roll"
             if out["roll"]:
                 # enlarged to hold all of the recorded frame: no box near a corner falls outside
                 recorded_shape = image.shape
-                cols, rows = derotated_pixels([b.x_px for b in boxes], [b.y_px for b in boxes], out["roll"],
-                                              recorded_shape, expand=True)
-                boxes = [dataclasses.replace(b, x_px=float(c), y_px=float(r)) for b, c, r in zip(boxes, cols, rows)]
+                boxes = derotated_boxes(boxes, out["roll"], recorded_shape, expand=True)
                 image = derotate(image, out["roll"], expand=True)
         out["n_boxes"] = len(boxes)
         t2 = time.perf_counter()
@@ -547,12 +536,9 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     if resume and out is None:
         raise ValueError("resume needs out (the folder of the run to resume)")
     if roll is not None and not (isinstance(roll, str) and roll == "auto"):
-        try:
-            roll = float(roll)
-        except (TypeError, ValueError):
-            raise ValueError(f"roll must be None, 'auto' or an angle in [-pi/2, pi/2] rad, got {roll!r}") from None
-        if not (np.isfinite(roll) and abs(roll) <= np.pi / 2):
-            raise ValueError(f"roll must be None, 'auto' or an angle in [-pi/2, pi/2] rad, got {roll!r}")
+        from .frames_io import _check_angle
+
+        roll = _check_angle(roll, "roll (None, 'auto' or an angle)")
     requested = int(workers) if workers is not None else (os.cpu_count() or 1)
     n_local = min(requested, len(paths))
     serial = scheduler is None and n_local <= 1
