@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from ipicl import presets, synth
-from ipicl.detect import boxes_from_csv, detect, match_circles
+from ipicl.detect import boxes_from_csv, detect, fringe_roll, match_circles
+from ipicl.frames_io import derotate, derotated_pixels
 from ipicl.plots import pi_circles
 from _host import cpu_name as _cpu_name
 
@@ -182,7 +183,7 @@ def main(argv=None):
     frames = sorted(args.data.glob("*.png"))
     if not frames:
         sys.exit(f"no frames under {args.data}")
-    rows, all_c, all_r = [], [], []
+    rows, all_c, all_r, turned = [], [], [], []
     totals = dict(n_gt=0, n_det=0, tp=0, time=0.0)
     draw = {int(s) for s in args.overlays.split(",") if s}
     for i, png in enumerate(frames):
@@ -202,6 +203,12 @@ def main(argv=None):
             det_v = as_array(fn(image, **kw))
             variants_stats.append(dict(frame_stats(det_v, gt), time=time.perf_counter() - t0))
         rows.append((png.stem, s, dt, variants_stats))
+        # the same detector on the frame turned by its fringe roll, labels moved with it
+        # (derotate as `ipicl fit --roll` would if it detected after the turn)
+        angle = fringe_roll(image, boxes)
+        cols, rws = derotated_pixels(gt[:, 0], gt[:, 1], angle, image.shape, expand=True)
+        det_t = as_array(detect(derotate(image, angle, expand=True)))
+        turned.append((png.stem, angle, frame_stats(det_t, np.c_[cols, rws, gt[:, 2]])))
         all_c.append(s["centre"])
         all_r.append(s["radius"])
         for k in ("n_gt", "n_det", "tp"):
@@ -262,6 +269,19 @@ def main(argv=None):
             t = np.mean([x["time"] for x in sel])
             lines.append(f"| {vname} | {split} | {ng} | {nd} | {tp} | {p:.3f} | {r:.3f} | "
                          f"{f:.3f} | {t:.2f} |")
+    tp, nd, ng = (sum(t[2][k] for t in turned) for k in ("tp", "n_det", "n_gt"))
+    lines += ["", "## Frames turned by their fringe roll", "",
+              "`detect(derotate(image, fringe_roll(image, boxes), expand=True))`, the labels moved "
+              "with the turn (`derotated_pixels`): the cubic interpolation changes the grey-level "
+              "statistics the detector relies on (quantisation step, pixel noise), which is why "
+              "`ipicl fit --roll` detects on the frame as recorded and moves the boxes instead.", "",
+              "| frame | roll (deg) | labelled | detected | matched | precision | recall | F1 |",
+              "|---|---|---|---|---|---|---|---|"]
+    for name, angle, st in turned:
+        lines.append(f"| {name} | {np.degrees(angle):.2f} | {st['n_gt']} | {st['n_det']} | {st['tp']} | "
+                     f"{st['p']:.3f} | {st['r']:.3f} | {st['f1']:.3f} |")
+    p, r, f = prf(tp, nd, ng)
+    lines.append(f"| **all** | | {ng} | {nd} | {tp} | **{p:.3f}** | **{r:.3f}** | **{f:.3f}** |")
     lines += ["", "## Synthetic bubble frames", "",
               "Truth: the disc of each bubble's brightest glare point, "
               "`ipicl.plots.pi_circles(system, truth, shape)` (what `ipicl demo` judges "

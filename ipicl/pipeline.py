@@ -687,7 +687,7 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         hold all of it (:func:`ipicl.frames_io.derotate`, ``expand=True``); ``"auto"``
         measures it per frame on its boxes (:func:`ipicl.detect.fringe_roll`). The boxes are found (or given) on the frame as
         recorded and moved with the turn: the detector's statistics expect the camera's grey
-        levels (on the turned, interpolated fj_ipi frames its F1 drops from 0.866 to 0.820).
+        levels (on the turned, interpolated fj_ipi frames its F1 drops from 0.866 to 0.824).
         The fit works on the turned frame, whose axes are the system's x, y; the table's
         pixel coordinates (``col``, ``row``, ``box_*``) are the recorded frame's, the pictures
         show the turned frame, and ``run.json`` records each frame's angle. None (default):
