@@ -270,6 +270,11 @@ def derotated_pixels(col, row, angle, shape, expand=False):
     (ndarray, ndarray)
         Column and row in the derotated frame.
 
+    Raises
+    ------
+    ValueError
+        If ``angle`` is not finite or outside [-pi/2, pi/2].
+
     Examples
     --------
     >>> c, r = derotated_pixels(30.0, 20.0, np.pi / 2, (41, 41))
@@ -310,7 +315,20 @@ def derotated_boxes(boxes, angle, shape, expand=False):
 def original_pixels(col, row, angle, shape, expand=False):
     """Pixel coordinates in the original frame of points (col, row) of the derotated one.
 
-    The inverse of :func:`derotated_pixels` (same arguments; ``shape`` is the original frame's).
+    The inverse of :func:`derotated_pixels`.
+
+    Parameters
+    ----------
+    col, row : array_like
+        Column and row (pixels) in the derotated frame.
+    angle, shape, expand
+        As for :func:`derotated_pixels` (``shape`` is the original frame's); the same
+        ValueError for a bad angle.
+
+    Returns
+    -------
+    (ndarray, ndarray)
+        Column and row in the original frame.
 
     Examples
     --------
