@@ -7,6 +7,12 @@ Starting from a detection box:
 2. global diameter search over [d_min, d_max] on ``P_dia`` at the initial position (the Fourier
    magnitude does not care about the exact position): a uniform grid whose best local minima are
    refined by bounded 1-D searches (default), or nlopt's DIRECT-L (``global_search="direct"``);
+   beside it, for the residual polish, the basins of the *phase-free* likelihood
+   (``mismatch.phase_free_mismatch``: the least-squares residual with the glare points' relative
+   phase fitted in closed form, over integer and half-pixel shifts within the box's uncertainty),
+   each with the place that goes with it. Where noise swamps the spectrum or aliasing puts its
+   best minimum on a wrong frequency, the likelihood still ranks the right basin (table 1: d
+   outliers 7 -> 1 of 200 at +-1 px, 21 -> 5 at +-5 px);
 3. stage 1: bounded local search of (x, y, z, d) on ``P_pos`` (no-interference image, eq. 27);
 4. stage 2: bounded local search of (z, d) on ``P_pos + P_dia`` with (x, y) fixed (the paper's
    last step);
@@ -38,7 +44,7 @@ import numpy as np
 
 from . import mismatch
 from .render import render
-from .scene import Particles, illumination_phase
+from .scene import Emitters, Particles, illumination_phase
 
 __all__ = ["fit_particle", "ParticleFit", "FitSettings", "LOCAL_ALGORITHMS"]
 
@@ -284,6 +290,7 @@ class _Problem:
         self.system = system
         self.background = background
         self.st = st
+        self.u = u
         self.shape = image.shape
         rows, cols = image.shape
         if not (-0.5 <= box.x_px <= cols - 0.5 and -0.5 <= box.y_px <= rows - 0.5):
@@ -536,6 +543,83 @@ def _global_diameter(prob, st, base=None):
         d, fd = _minimise(lambda v: f(v[0]), [ds[i]], [a], [b], "bobyqa", 20, 1e-5)
         found.append((min(fd, vals[i]), float(d[0]) if fd <= vals[i] else float(ds[i])))
     return [d for _, d in sorted(found)]
+
+
+def _glare_fields(prob, p, dx=(0.0,)):
+    """Field (K, M, N) of each of the K glare points of the particle at p on the snippet, for the
+    particle moved by each of ``dx`` (m) in x: a list, one array per move.
+
+    Their common phase is whatever the renderer gives: only ``|f_k|^2`` and ``f_k f_l*`` are used.
+    """
+    x, y, z, d = p
+    em = Particles(x, y, z, d).emitters(prob.system)
+    kw = dict(window=prob.window, precision=prob.st.precision, backend=prob.st.backend, queue=prob.st.queue,
+              terms=prob.st.terms)
+    out = []
+    for move in dx:
+        prob.evals += 1
+        one = [Emitters(em.x[k] + move, em.y[k], em.z[k], em.amplitude[k], 0) for k in range(len(em))]
+        out.append(np.array([render(prob.system, e, prob.shape, mode="field", **kw) for e in one]))
+    return out
+
+
+def _phase_free_candidates(prob, st, base, d_base=None, shift=1):
+    """Starts (x, y, z, d) in the best basins of the phase-free residual, best first.
+
+    ``mismatch.phase_free_mismatch`` on a grid of ``grid_steps`` diameters, each at the integer
+    shifts of up to ``shift`` pixels around ``base`` (x, y, z) (x following the brightest glare
+    point's offset for ``box_reference="brightest"``, ``d_base`` the d that ``base``'s x holds
+    for), the other particles' own fringes as fixed images; its ``grid_candidates`` best local
+    minima are refined by a bounded local search of the phase-free residual on all four
+    parameters (unshifted, at their own position). Where ``P_dia``'s spectrum is swamped by noise
+    or an aliased PI puts its best minimum on a wrong frequency, the likelihood with the fringe
+    phase profiled out still ranks the right basin, and its start comes with the x, y that go
+    with it (the PI's place moves with d).
+    """
+    lo, hi = st.d_range
+    base = np.asarray(base, float)
+    target = prob._power_target.reshape(prob.obs.shape)
+    fixed = None if prob.background is None else prob.background.own[None]
+    ref = _bright_shift(prob, d_base) if d_base is not None else 0.0
+
+    def at(d, dy=0, dx=0):
+        x = base[0] + _bright_shift(prob, d) - ref
+        if dx or dy:
+            col, row = prob.system.to_pixels(x, base[1], base[2], prob.shape)
+            x, y = prob.system.from_pixels(float(col) + dx, float(row) + dy, base[2], prob.shape)
+            return np.array([float(x), float(y), base[2], d])
+        return np.array([x, base[1], base[2], d])
+
+    def value(p):
+        return mismatch.phase_free_mismatch(_glare_fields(prob, p)[0], target, fixed)[0]
+
+    # the phase-free residual varies on the scale of microns, not of a fringe-phase period: two
+    # thirds of the grid of P_dia (measured on table 1's outliers: as many basins found)
+    ds = np.linspace(lo, hi, max(2 * st.grid_steps // 3, 2))
+    scanned = []
+    for d in ds:
+        # half-pixel steps in x too: the PI's place in x moves with d (tens of um of d per pixel
+        # for the bubble preset), so an integer grid alone would put the minimum beside the truth
+        p = at(d)
+        half = at(d, 0, 0.5)[0] - p[0]
+        tried = [mismatch.phase_free_mismatch(f, target, fixed, shift) + (h,)
+                 for f, h in zip(_glare_fields(prob, p, (0.0, half)), (0.0, 0.5))]
+        v, dy, dx, h = min(tried, key=lambda r: r[0])
+        scanned.append((v, dy, dx + h))
+    vals = np.array([v for v, _, _ in scanned])
+    interior = np.r_[True, vals[1:] < vals[:-1]] & np.r_[vals[:-1] <= vals[1:], True]
+    minima = np.nonzero(interior)[0]
+    minima = minima[np.argsort(vals[minima])][:st.grid_candidates]
+    step = ds[1] - ds[0] if ds.size > 1 else hi - lo
+    found = []
+    for i in minima:
+        _, dy, dx = scanned[i]
+        p0 = np.clip(at(ds[i], dy, dx), prob.lower, prob.upper)
+        a, b = prob.lower.copy(), prob.upper.copy()
+        a[3], b[3] = max(lo, ds[i] - 2 * step), min(hi, ds[i] + 2 * step)
+        p, f = _minimise(value, p0, a, b, "bobyqa", 40, 1e-4)
+        found.append((min(f, vals[i]), p if f <= vals[i] else p0))
+    return [p for _, p in sorted(found, key=lambda r: r[0])]
 
 
 def _bright_shift(prob, d):
@@ -870,7 +954,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             if rescreen and st.polish_functional == "residual":
                 found = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
                 _recentre(prob, [p0[3]] + found)
-                others = _starts_for(prob, p0, found)
+                others = _starts_for(prob, p0, found) + _phase_free_candidates(prob, st, p0[:3], p0[3])
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
@@ -901,6 +985,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
             p2 = np.r_[p1[:3], ds[0]]
             others = _starts_for(prob, p2, [d for d in ds[1:] if abs(d - ds[0]) > 1e-6])
+            # the phase-free likelihood's basins, each with its own place (box start: the shifts
+            # cover the box's uncertainty)
+            others += _phase_free_candidates(prob, st, [prob.x_box, prob.y0, prob.z0], shift=int(np.ceil(prob.u)))
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]

@@ -20,6 +20,7 @@ shape (K, M, N), so a global search or finite differences evaluate many candidat
 """
 
 import numpy as np
+from scipy import fft as sp_fft
 from scipy import ndimage
 
 __all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch"]
@@ -265,3 +266,134 @@ def diameter_mismatch(sim, obs, pad=2, obs_spectrum=None):
     out = -_pearson(spectrum(sim, pad), ref)
     out = np.where(np.isfinite(out), out, 0.0)
     return float(out[0]) if single else out
+
+
+def glare_columns(fields):
+    """Images whose linear combinations are the particle's image for any glare-point phases.
+
+    ``|sum_k a_k f_k|^2 = sum_k |a_k|^2 |f_k|^2 + sum_{k<l} 2 Re(a_k a_l* f_k f_l*)``: with the
+    glare points' relative amplitudes as modelled, the first term is one image and each pair's
+    cross term a combination of ``Re(f_k f_l*)`` and ``Im(f_k f_l*)`` with the pair's relative
+    phase in its coefficients.
+
+    Parameters
+    ----------
+    fields : ndarray of shape (K, M, N), complex
+        The field of each glare point on the snippet.
+
+    Returns
+    -------
+    ndarray of shape (1 + K (K - 1), M, N)
+        ``sum_k |f_k|^2``, then ``Re`` and ``Im`` of ``f_k f_l*`` for each pair k < l.
+    """
+    fields = np.asarray(fields)
+    k = fields.shape[0]
+    cols = np.empty((1 + k * (k - 1),) + fields.shape[1:])
+    cols[0] = (fields.real ** 2 + fields.imag ** 2).sum(axis=0)
+    j = 1
+    for a in range(k):
+        for b in range(a + 1, k):
+            prod = fields[a] * np.conj(fields[b])
+            cols[j], cols[j + 1] = prod.real, prod.imag
+            j += 2
+    return cols
+
+
+def phase_free_mismatch(fields, obs, fixed=None, shift=0):
+    """Least-squares residual with the glare points' relative phases free, over integer shifts.
+
+    The model of the observed intensity snippet is ``c . glare_columns(fields)`` moved by an
+    integer shift ``(dy, dx)``, plus ``e . fixed`` (images that do not move: the other particles'
+    own fringes) and an offset, with every coefficient fitted by least squares. The glare points'
+    relative phase turns by 2 pi per fringe-phase period of d (0.36 um for the bubble preset),
+    so the plain residual has a minimum every period and no slope between them; with the phase
+    free, what is left is the fringe *frequency*, the PI's size and its place: a likelihood
+    (profiled over the phase) that varies on the scale of microns in d, for a global search.
+    The shifts cover the box's uncertainty without rendering again: their correlations are
+    computed by FFT (zero-padded, no wrap-around; a column is taken as zero outside the window).
+
+    Parameters
+    ----------
+    fields : ndarray of shape (K, M, N), complex
+        Each glare point's field on the snippet, the particle at the unshifted position.
+    obs : ndarray of shape (M, N)
+        Observed snippet, intensity-like (a camera image, or the square of a modulus).
+    fixed : ndarray of shape (L, M, N), optional
+        Images that are not shifted (e.g. the other particles' own-fringe images).
+    shift : int
+        Largest shift (pixels) tried along each axis, >= 0.
+
+    Returns
+    -------
+    (residual, dy, dx)
+        The smallest ``|obs - model|^2 / |obs - mean(obs)|^2`` (in [0, 1]; 1 for a constant
+        snippet) and the shift (rows, columns) of the particle's image that gives it.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.arange(48.0)
+    >>> disc = np.exp(-((x[:, None] - 24) ** 2 + (x[None, :] - 24) ** 2) / 80.0)
+    >>> f = np.array([disc * np.exp(0.6j * x[None, :]), 0.7 * disc + 0j])
+    >>> obs = np.roll(np.abs(f[0] * np.exp(2.1j) + f[1]) ** 2, 2, axis=1)   # another phase, 2 px right
+    >>> r, dy, dx = phase_free_mismatch(f, obs, shift=3)
+    >>> (round(r, 6), dy, dx)
+    (0.0, 0, 2)
+    """
+    obs = _check_obs(obs)
+    shift = int(shift)
+    if shift < 0:
+        raise ValueError(f"shift must be an integer >= 0, got {shift!r}")
+    cols = glare_columns(fields)
+    if cols.shape[1:] != obs.shape:
+        raise ValueError(f"fields must have shape (K, {obs.shape[0]}, {obs.shape[1]}), got {np.shape(fields)}")
+    fixed = np.zeros((0,) + obs.shape) if fixed is None else np.asarray(fixed, float).reshape((-1,) + obs.shape)
+    t = obs - obs.mean()
+    total = float((t * t).sum())
+    if total == 0:
+        return 1.0, 0, 0
+    fixed = fixed - fixed.mean(axis=(1, 2), keepdims=True)
+    m, n = obs.shape
+    # a moved column is zero outside its support and taken as lying inside the window, so its sum
+    # there does not move: the offset's share of the Gram matrix is one outer product of the means,
+    # and the centred target and fixed images see it through plain correlations
+    if shift:
+        size = (sp_fft.next_fast_len(m + shift, real=True), sp_fft.next_fast_len(n + shift, real=True))
+        spec = np.conj(sp_fft.rfft2(cols, size))
+        rows = np.r_[0:shift + 1, size[0] - shift:size[0]]
+        cs = np.r_[0:shift + 1, size[1] - shift:size[1]]
+
+    def corr(img):
+        # sum_r img(r) col(r - s) for every column and shift s: (J, S)
+        if not shift:
+            return cols.reshape(cols.shape[0], -1) @ img.ravel()[:, None]
+        c = sp_fft.irfft2(sp_fft.rfft2(img, size)[None] * spec, size)
+        return c[:, rows][:, :, cs].reshape(cols.shape[0], -1)
+
+    j, l, s = cols.shape[0], fixed.shape[0], (2 * shift + 1) ** 2
+    flat = cols.reshape(j, -1)
+    mean = flat.mean(axis=1)
+    gram = np.empty((s, j + l, j + l))
+    gram[:, :j, :j] = flat @ flat.T - flat.shape[1] * np.outer(mean, mean)
+    rhs = np.empty((s, j + l))
+    rhs[:, :j] = corr(t).T
+    if l:
+        ff = fixed.reshape(l, -1)
+        gram[:, j:, j:] = ff @ ff.T
+        cross = np.stack([corr(img) for img in fixed], axis=-1)    # (J, S, L)
+        gram[:, :j, j:] = cross.transpose(1, 0, 2)
+        gram[:, j:, :j] = cross.transpose(1, 2, 0)
+        rhs[:, j:] = ff @ t.ravel()
+    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=1, axis2=2))).max(axis=0)
+    scale[scale == 0] = 1.0
+    g = gram / np.outer(scale, scale)
+    r = rhs / scale
+    # a column that is all but zero (a glare point the window barely sees) must not blow up the fit
+    g += 1e-10 * np.eye(j + l)
+    coef = np.linalg.solve(g, r[..., None])[..., 0]
+    explained = np.einsum("sj,sj->s", r, coef)
+    res = np.clip((total - explained) / total, 0.0, 1.0)
+    k = int(np.argmin(res))
+    offsets = np.r_[0:shift + 1, -shift:0]
+    dy, dx = np.unravel_index(k, (2 * shift + 1, 2 * shift + 1))
+    return float(res[k]), int(offsets[dy]), int(offsets[dx])

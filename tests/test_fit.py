@@ -155,3 +155,33 @@ def test_significance_of_a_chi_square_gain():
     assert significance(0.4, 0.5, 1000) == 0.0  # a worse fit with the particle gains nothing
     assert np.isclose(significance(1.0, 0.25, 406), np.sqrt(3 * 400))
     assert significance(1.0, 0.0, 100) == np.inf
+
+
+def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_search():
+    # table 1's draw 119 (bench/table1.py, seed 20379): a 60 um bubble 1.4 mm from focus, its
+    # fringes aliased; at the paper's noise the spectrum functional's two best basins are 106
+    # and 139 um, and the fit used to end 43 um off
+    from ipicl.fit import FitSettings, _global_diameter, _phase_free_candidates, _Problem
+
+    system = presets.bubble_tank()
+    rng = np.random.default_rng(20260 + 119)
+    p = synth.random_particles(rng, 1)
+    col, row = system.to_pixels(p.x, p.y, p.z)
+    d_px = system.d_pi(p.z[0]) / system.pixel_pitch
+    win = 0.5 * d_px * 1.3 + 12
+    r0, c0, n = int(row[0] - win), int(col[0] - win), int(2 * win) + 1
+    img = np.zeros(system.sensor_shape)
+    img[r0:r0 + n, c0:c0 + n] = ipicl.render(system, p, system.sensor_shape, window=(r0, c0, n, n), backend="numpy")
+    obs = synth.add_noise(img, rng, var=0.1)
+    err = rng.uniform(-1, 1, 3)
+    box = ipicl.Box(float(col[0]) + err[0], float(row[0]) + err[1], d_px + err[2])
+    d = float(p.d[0])
+    st = FitSettings()
+    prob = _Problem(obs, system, box, 1.0, st)
+    assert min(abs(c - d) for c in _global_diameter(prob, st)) > 20e-6
+    found = _phase_free_candidates(prob, st, [prob.x0, prob.y0, prob.z0], shift=1)
+    assert abs(found[0][3] - d) < 3e-6
+    fit = fit_particle(obs, system, box)
+    assert abs(fit.d - d) < 1e-6
+    px = system.object_pixel_size
+    assert abs(fit.x - p.x[0]) < 0.5 * px and abs(fit.y - p.y[0]) < 0.5 * px

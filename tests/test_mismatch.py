@@ -73,3 +73,46 @@ def test_bad_inputs():
         mismatch.spectrum(good, pad=0)
     with pytest.raises(ValueError, match="data_range"):
         mismatch.ssim(good, good, 0.0)
+
+
+def _two_glare_points(n=48, freq=0.6):
+    x = np.arange(float(n))
+    disc = np.exp(-((x[:, None] - n / 2) ** 2 + (x[None, :] - n / 2) ** 2) / 80.0)
+    return np.array([disc * np.exp(1j * freq * x[None, :]), 0.7 * disc + 0j])
+
+
+def test_phase_free_mismatch_is_the_plain_residual_minimised_over_the_glare_phase():
+    f = _two_glare_points()
+    rng = np.random.default_rng(5)
+    obs = np.abs(f[0] * np.exp(2.1j) + f[1]) ** 2 + rng.normal(0, 0.02, f.shape[1:])
+    free, dy, dx = mismatch.phase_free_mismatch(f, obs)
+    phases = np.linspace(0, 2 * np.pi, 721)
+    plain = mismatch.residual_mismatch(np.abs(f[0][None] * np.exp(1j * phases)[:, None, None] + f[1][None]) ** 2, obs)
+    # the cross term's amplitude is free too: never above the best phase, and hardly below it
+    assert free <= plain.min() + 1e-12
+    assert plain.min() - free < 2e-3 * plain.min()
+    assert (dy, dx) == (0, 0)
+    # a wrong fringe frequency is not rescued by any phase
+    assert mismatch.phase_free_mismatch(_two_glare_points(freq=0.5), obs)[0] > 5 * free
+
+
+def test_phase_free_mismatch_finds_the_shift_with_fixed_images():
+    f = _two_glare_points()
+    rng = np.random.default_rng(6)
+    fixed = rng.random((1,) + f.shape[1:])
+    obs = 2.0 * np.roll(np.abs(f[0] * np.exp(0.4j) - f[1]) ** 2, (-2, 1), axis=(0, 1)) + 0.5 * fixed[0] + 3.0
+    r, dy, dx = mismatch.phase_free_mismatch(f, obs, fixed, shift=3)
+    assert (dy, dx) == (-2, 1)
+    assert r < 1e-8
+    assert mismatch.phase_free_mismatch(f, obs, fixed, shift=1)[0] > 100 * r
+    assert mismatch.phase_free_mismatch(f, obs, shift=3)[0] > 1e-3
+
+
+def test_phase_free_mismatch_bad_inputs():
+    f = _two_glare_points()
+    obs = np.abs(f.sum(axis=0)) ** 2
+    with pytest.raises(ValueError, match="shift"):
+        mismatch.phase_free_mismatch(f, obs, shift=-1)
+    with pytest.raises(ValueError, match="fields must have shape"):
+        mismatch.phase_free_mismatch(f[:, :40], obs)
+    assert mismatch.phase_free_mismatch(f, np.ones_like(obs)) == (1.0, 0, 0)
