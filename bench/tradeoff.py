@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = [
     ("default (residual polish, best branch, 1 neighbour per side)", {}),
     ("no polish (paper stages)", dict(polish=False, ensemble=0)),
+    ("no phase-free candidates", dict(phase_free=False)),
     ("SSIM polish + 1 restart (previous default)", dict(polish_functional="ssim", ensemble=1)),
     ("posterior mean over branches", dict(estimate="mean")),
     ("2 neighbour branches per side", dict(branches=2)),

@@ -66,6 +66,10 @@ class FitSettings:
         ``grid_candidates`` best local minima, or DIRECT-L with ``direct_evals`` evaluations.
     grid_steps, grid_candidates, direct_evals : int
         Budgets of the global search.
+    phase_free : bool
+        Residual polish: add the basins of the phase-free likelihood
+        (``mismatch.phase_free_mismatch``) to the global search's candidates. Table 1: d outliers
+        7 -> 1 of 200 (+-1 px boxes), for about 0.4 s more per particle.
     local_algorithm : str
         nlopt local optimiser: one of ``LOCAL_ALGORITHMS``.
     xtol : float
@@ -122,6 +126,7 @@ class FitSettings:
     grid_steps: int = 60
     grid_candidates: int = 2
     direct_evals: int = 100
+    phase_free: bool = True
     local_algorithm: str = "bobyqa"
     xtol: float = 1e-4
     stage1_evals: int = 80
@@ -566,10 +571,11 @@ def _glare_fields(prob, p, dx=(0.0,)):
 def _phase_free_candidates(prob, st, base, d_base=None, shift=1):
     """Starts (x, y, z, d) in the best basins of the phase-free residual, best first.
 
-    ``mismatch.phase_free_mismatch`` on a grid of ``grid_steps`` diameters, each at the integer
-    shifts of up to ``shift`` pixels around ``base`` (x, y, z) (x following the brightest glare
-    point's offset for ``box_reference="brightest"``, ``d_base`` the d that ``base``'s x holds
-    for), the other particles' own fringes as fixed images; its ``grid_candidates`` best local
+    ``mismatch.phase_free_mismatch`` on a grid of two thirds of ``grid_steps`` diameters, each at
+    the integer shifts of up to ``shift`` pixels around ``base`` (x, y, z) and half a pixel beside
+    them in x (x following the brightest glare point's offset for ``box_reference="brightest"``,
+    ``d_base`` the d that ``base``'s x holds for), the other particles' own fringes as fixed
+    images; its ``grid_candidates`` best local
     minima are refined by a bounded local search of the phase-free residual on all four
     parameters (unshifted, at their own position). Where ``P_dia``'s spectrum is swamped by noise
     or an aliased PI puts its best minimum on a wrong frequency, the likelihood with the fringe
@@ -954,7 +960,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             if rescreen and st.polish_functional == "residual":
                 found = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
                 _recentre(prob, [p0[3]] + found)
-                others = _starts_for(prob, p0, found) + _phase_free_candidates(prob, st, p0[:3], p0[3])
+                others = _starts_for(prob, p0, found)
+                if st.phase_free:
+                    others += _phase_free_candidates(prob, st, p0[:3], p0[3])
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
@@ -987,7 +995,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             others = _starts_for(prob, p2, [d for d in ds[1:] if abs(d - ds[0]) > 1e-6])
             # the phase-free likelihood's basins, each with its own place (box start: the shifts
             # cover the box's uncertainty)
-            others += _phase_free_candidates(prob, st, [prob.x_box, prob.y0, prob.z0], shift=int(np.ceil(prob.u)))
+            if st.phase_free:
+                others += _phase_free_candidates(prob, st, [prob.x_box, prob.y0, prob.z0],
+                                                 shift=int(np.ceil(prob.u)))
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]
