@@ -568,16 +568,15 @@ def _glare_fields(prob, p, dx=(0.0,)):
     return out
 
 
-def _phase_free_candidates(prob, st, base, d_base=None, shift=1):
+def _phase_free_candidates(prob, st, base, shift=1):
     """Starts (x, y, z, d) in the best basins of the phase-free residual, best first.
 
     ``mismatch.phase_free_mismatch`` on a grid of two thirds of ``grid_steps`` diameters, each at
-    the integer shifts of up to ``shift`` pixels around ``base`` (x, y, z) and half a pixel beside
-    them in x (x following the brightest glare point's offset for ``box_reference="brightest"``,
-    ``d_base`` the d that ``base``'s x holds for), the other particles' own fringes as fixed
-    images; its ``grid_candidates`` best local
-    minima are refined by a bounded local search of the phase-free residual on all four
-    parameters (unshifted, at their own position). Where ``P_dia``'s spectrum is swamped by noise
+    the integer shifts of up to ``shift`` pixels around ``base`` (x, y, z: the box's) and half a
+    pixel beside them in x (x following the brightest glare point's offset for
+    ``box_reference="brightest"``), the other particles' own fringes as fixed images; its
+    ``grid_candidates`` best local minima are refined by a bounded local search of the
+    phase-free residual on all four parameters (unshifted, at their own position). Where ``P_dia``'s spectrum is swamped by noise
     or an aliased PI puts its best minimum on a wrong frequency, the likelihood with the fringe
     phase profiled out still ranks the right basin, and its start comes with the x, y that go
     with it (the PI's place moves with d).
@@ -586,10 +585,9 @@ def _phase_free_candidates(prob, st, base, d_base=None, shift=1):
     base = np.asarray(base, float)
     target = prob._power_target.reshape(prob.obs.shape)
     fixed = None if prob.background is None else prob.background.own[None]
-    ref = _bright_shift(prob, d_base) if d_base is not None else 0.0
 
     def at(d, dy=0, dx=0):
-        x = base[0] + _bright_shift(prob, d) - ref
+        x = base[0] + _bright_shift(prob, d)
         if dx or dy:
             col, row = prob.system.to_pixels(x, base[1], base[2], prob.shape)
             x, y = prob.system.from_pixels(float(col) + dx, float(row) + dy, base[2], prob.shape)
@@ -960,9 +958,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             if rescreen and st.polish_functional == "residual":
                 found = [d for d in _global_diameter(prob, st, base=p0[:3]) if abs(d - p0[3]) > 1e-6]
                 _recentre(prob, [p0[3]] + found)
+                # not the phase-free basins: on 5 table-2 frames they changed no outlier here and
+                # cost a quarter of the frame's time (15 s of 67)
                 others = _starts_for(prob, p0, found)
-                if st.phase_free:
-                    others += _phase_free_candidates(prob, st, p0[:3], p0[3])
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
