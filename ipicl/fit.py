@@ -520,6 +520,13 @@ def _minimise(fun, x0, lower, upper, algorithm, maxeval, xtol, global_search=Fal
     return best["x"], best["f"]
 
 
+def _grid_minima(vals, k):
+    """Indices of the ``k`` lowest local minima of a 1-D grid of values (ends included), lowest first."""
+    interior = np.r_[True, vals[1:] < vals[:-1]] & np.r_[vals[:-1] <= vals[1:], True]
+    minima = np.nonzero(interior)[0]
+    return minima[np.argsort(vals[minima])][:k]
+
+
 def _global_diameter(prob, st, base=None):
     """Diameters of the best minima of ``P_dia`` at a fixed position, best first.
 
@@ -538,9 +545,7 @@ def _global_diameter(prob, st, base=None):
         return [float(d[0])]
     ds = np.linspace(lo, hi, st.grid_steps)
     vals = np.array([f(d) for d in ds])
-    interior = np.r_[True, vals[1:] < vals[:-1]] & np.r_[vals[:-1] <= vals[1:], True]
-    minima = np.nonzero(interior)[0]
-    minima = minima[np.argsort(vals[minima])][:st.grid_candidates]
+    minima = _grid_minima(vals, st.grid_candidates)
     step = ds[1] - ds[0] if ds.size > 1 else hi - lo
     found = []
     for i in minima:
@@ -598,7 +603,7 @@ def _phase_free_candidates(prob, st, base, shift=1):
         return mismatch.phase_free_mismatch(_glare_fields(prob, p)[0], target, fixed)[0]
 
     # the phase-free residual varies on the scale of microns, not of a fringe-phase period: two
-    # thirds of the grid of P_dia (measured on table 1's outliers: as many basins found)
+    # thirds of the grid of P_dia (on table 1's 28 outliers as many were left, 5, as with all of it)
     ds = np.linspace(lo, hi, max(2 * st.grid_steps // 3, 2))
     scanned = []
     for d in ds:
@@ -611,9 +616,7 @@ def _phase_free_candidates(prob, st, base, shift=1):
         v, dy, dx, h = min(tried, key=lambda r: r[0])
         scanned.append((v, dy, dx + h))
     vals = np.array([v for v, _, _ in scanned])
-    interior = np.r_[True, vals[1:] < vals[:-1]] & np.r_[vals[:-1] <= vals[1:], True]
-    minima = np.nonzero(interior)[0]
-    minima = minima[np.argsort(vals[minima])][:st.grid_candidates]
+    minima = _grid_minima(vals, st.grid_candidates)
     step = ds[1] - ds[0] if ds.size > 1 else hi - lo
     found = []
     for i in minima:
