@@ -633,17 +633,20 @@ def _bright_shift(prob, d):
     """x offset (m) from the brightest glare point's image to the particle centre, for diameter d.
 
     A glare point at ``w`` (radii, along e_theta = -x) images at ``x_p - w d / 2``: the offset of
-    the brightest one depends on the diameter. 0 unless ``box_reference="brightest"``.
+    the brightest one depends on the diameter. 0 unless ``box_reference="brightest"``. The glare
+    points are the renderer's (``scattering.emitter_table``, cached), so the offset is the
+    model's; the global searches ask for it at every diameter they try.
     """
-    from .scattering import glare_points
+    from .scattering import emitter_table
 
     if prob.st.box_reference != "brightest":
         return 0.0
     theta = float(prob.system.scattering_angle_at(prob.x_box, prob.z0))
-    g = glare_points(prob.system, d, theta)
-    if g.w.size == 0:
+    w, amp, valid = emitter_table(prob.system, [d], theta)
+    if not valid[0].any():
         return 0.0
-    return 0.5 * d * float(g.w[int(np.argmax(np.abs(g.amplitude)))])
+    k = int(np.argmax(np.where(valid[0], np.abs(amp[0]), -1.0)))
+    return 0.5 * d * float(w[0, k])
 
 
 def _recentre(prob, diameters):
