@@ -581,10 +581,10 @@ def _phase_free_candidates(prob, st, base, shift=1):
     pixel beside them in x (x following the brightest glare point's offset for
     ``box_reference="brightest"``), the other particles' own fringes as fixed images; its
     ``grid_candidates`` best local minima are refined by a bounded local search of the
-    phase-free residual on all four parameters (unshifted, at their own position). Where ``P_dia``'s spectrum is swamped by noise
-    or an aliased PI puts its best minimum on a wrong frequency, the likelihood with the fringe
-    phase profiled out still ranks the right basin, and its start comes with the x, y that go
-    with it (the PI's place moves with d).
+    phase-free residual on all four parameters (unshifted, at their own position). Where
+    ``P_dia``'s spectrum is swamped by noise or an aliased PI puts its best minimum on a wrong
+    frequency, the likelihood with the fringe phase profiled out still ranks the right basin,
+    and its start comes with the x, y that go with it (the PI's place moves with d).
     """
     lo, hi = st.d_range
     base = np.asarray(base, float)
@@ -610,11 +610,10 @@ def _phase_free_candidates(prob, st, base, shift=1):
         # half-pixel steps in x too: the PI's place in x moves with d (tens of um of d per pixel
         # for the bubble preset), so an integer grid alone would put the minimum beside the truth
         p = at(d)
-        half = at(d, 0, 0.5)[0] - p[0]
-        tried = [mismatch.phase_free_mismatch(f, target, fixed, shift) + (h,)
-                 for f, h in zip(_glare_fields(prob, p, (0.0, half)), (0.0, 0.5))]
-        v, dy, dx, h = min(tried, key=lambda r: r[0])
-        scanned.append((v, dy, dx + h))
+        moves = _glare_fields(prob, p, (0.0, at(d, 0, 0.5)[0] - p[0]))
+        v, dy, dx = mismatch.phase_free_mismatch(np.array(moves), target, fixed, shift)
+        h = int(np.argmin(v))
+        scanned.append((float(v[h]), int(dy[h]), int(dx[h]) + 0.5 * h))
     vals = np.array([v for v, _, _ in scanned])
     minima = _grid_minima(vals, st.grid_candidates)
     step = ds[1] - ds[0] if ds.size > 1 else hi - lo

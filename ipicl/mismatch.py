@@ -23,7 +23,8 @@ import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage
 
-__all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch"]
+__all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch",
+           "glare_columns", "phase_free_mismatch"]
 
 _K1, _K2, _WIN = 0.01, 0.03, 7
 
@@ -278,23 +279,23 @@ def glare_columns(fields):
 
     Parameters
     ----------
-    fields : ndarray of shape (K, M, N), complex
-        The field of each glare point on the snippet.
+    fields : ndarray of shape (..., K, M, N), complex
+        The field of each glare point on the snippet (a leading batch of candidates allowed).
 
     Returns
     -------
-    ndarray of shape (1 + K (K - 1), M, N)
+    ndarray of shape (..., 1 + K (K - 1), M, N)
         ``sum_k |f_k|^2``, then ``Re`` and ``Im`` of ``f_k f_l*`` for each pair k < l.
     """
     fields = np.asarray(fields)
-    k = fields.shape[0]
-    cols = np.empty((1 + k * (k - 1),) + fields.shape[1:])
-    cols[0] = (fields.real ** 2 + fields.imag ** 2).sum(axis=0)
+    k = fields.shape[-3]
+    cols = np.empty(fields.shape[:-3] + (1 + k * (k - 1),) + fields.shape[-2:])
+    cols[..., 0, :, :] = (fields.real ** 2 + fields.imag ** 2).sum(axis=-3)
     j = 1
     for a in range(k):
         for b in range(a + 1, k):
-            prod = fields[a] * np.conj(fields[b])
-            cols[j], cols[j + 1] = prod.real, prod.imag
+            prod = fields[..., a, :, :] * np.conj(fields[..., b, :, :])
+            cols[..., j, :, :], cols[..., j + 1, :, :] = prod.real, prod.imag
             j += 2
     return cols
 
@@ -311,11 +312,13 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
     (profiled over the phase) that varies on the scale of microns in d, for a global search.
     The shifts cover the box's uncertainty without rendering again: their correlations are
     computed by FFT (zero-padded, no wrap-around; a column is taken as zero outside the window).
+    A batch of candidates shares the observed and fixed images' transforms.
 
     Parameters
     ----------
-    fields : ndarray of shape (K, M, N), complex
-        Each glare point's field on the snippet, the particle at the unshifted position.
+    fields : ndarray of shape (K, M, N) or (B, K, M, N), complex
+        Each glare point's field on the snippet, the particle at the unshifted position; or a
+        batch of B candidates with the same number K of glare points.
     obs : ndarray of shape (M, N)
         Observed snippet, intensity-like (a camera image, or the square of a modulus).
     fixed : ndarray of shape (L, M, N), optional
@@ -327,7 +330,8 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
     -------
     (residual, dy, dx)
         The smallest ``|obs - model|^2 / |obs - mean(obs)|^2`` (in [0, 1]; 1 for a constant
-        snippet) and the shift (rows, columns) of the particle's image that gives it.
+        snippet) and the shift (rows, columns) of the particle's image that gives it: floats
+        and ints, or arrays of shape (B,) for a batch.
 
     Examples
     --------
@@ -344,16 +348,21 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
     shift = int(shift)
     if shift < 0:
         raise ValueError(f"shift must be an integer >= 0, got {shift!r}")
-    cols = glare_columns(fields)
-    if cols.shape[1:] != obs.shape:
-        raise ValueError(f"fields must have shape (K, {obs.shape[0]}, {obs.shape[1]}), got {np.shape(fields)}")
+    fields = np.asarray(fields)
+    single = fields.ndim == 3
+    if fields.ndim not in (3, 4) or fields.shape[-2:] != obs.shape:
+        raise ValueError(f"fields must have shape (K, {obs.shape[0]}, {obs.shape[1]}) or (B, K, "
+                         f"{obs.shape[0]}, {obs.shape[1]}), got {fields.shape}")
+    cols = glare_columns(fields.reshape((-1,) + fields.shape[-3:]))     # (B, J, M, N)
+    nb, j = cols.shape[:2]
     fixed = np.zeros((0,) + obs.shape) if fixed is None else np.asarray(fixed, float).reshape((-1,) + obs.shape)
     t = obs - obs.mean()
     total = float((t * t).sum())
     if total == 0:
-        return 1.0, 0, 0
+        return (1.0, 0, 0) if single else (np.ones(nb), np.zeros(nb, int), np.zeros(nb, int))
     fixed = fixed - fixed.mean(axis=(1, 2), keepdims=True)
     m, n = obs.shape
+    flat = cols.reshape(nb, j, -1)
     # a moved column is zero outside its support and taken as lying inside the window, so its sum
     # there does not move: the offset's share of the Gram matrix is one outer product of the means,
     # and the centred target and fixed images see it through plain correlations
@@ -364,36 +373,37 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
         cs = np.r_[0:shift + 1, size[1] - shift:size[1]]
 
     def corr(img):
-        # sum_r img(r) col(r - s) for every column and shift s: (J, S)
+        # sum_r img(r) col(r - s) for every candidate, column and shift s: (B, J, S)
         if not shift:
-            return cols.reshape(cols.shape[0], -1) @ img.ravel()[:, None]
-        c = sp_fft.irfft2(sp_fft.rfft2(img, size)[None] * spec, size)
-        return c[:, rows][:, :, cs].reshape(cols.shape[0], -1)
+            return (flat @ img.ravel())[..., None]
+        c = sp_fft.irfft2(sp_fft.rfft2(img, size) * spec, size)
+        return c[:, :, rows][:, :, :, cs].reshape(nb, j, -1)
 
-    j, l, s = cols.shape[0], fixed.shape[0], (2 * shift + 1) ** 2
-    flat = cols.reshape(j, -1)
-    mean = flat.mean(axis=1)
-    gram = np.empty((s, j + l, j + l))
-    gram[:, :j, :j] = flat @ flat.T - flat.shape[1] * np.outer(mean, mean)
-    rhs = np.empty((s, j + l))
-    rhs[:, :j] = corr(t).T
+    l, s = fixed.shape[0], (2 * shift + 1) ** 2
+    mean = flat.mean(axis=2)
+    gram = np.empty((nb, s, j + l, j + l))
+    gram[:, :, :j, :j] = (flat @ flat.transpose(0, 2, 1) - flat.shape[2] * mean[:, :, None] * mean[:, None, :])[:, None]
+    rhs = np.empty((nb, s, j + l))
+    rhs[:, :, :j] = corr(t).transpose(0, 2, 1)
     if l:
         ff = fixed.reshape(l, -1)
-        gram[:, j:, j:] = ff @ ff.T
-        cross = np.stack([corr(img) for img in fixed], axis=-1)    # (J, S, L)
-        gram[:, :j, j:] = cross.transpose(1, 0, 2)
-        gram[:, j:, :j] = cross.transpose(1, 2, 0)
-        rhs[:, j:] = ff @ t.ravel()
-    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=1, axis2=2))).max(axis=0)
+        gram[:, :, j:, j:] = ff @ ff.T
+        cross = np.stack([corr(img) for img in fixed], axis=-1)    # (B, J, S, L)
+        gram[:, :, :j, j:] = cross.transpose(0, 2, 1, 3)
+        gram[:, :, j:, :j] = cross.transpose(0, 2, 3, 1)
+        rhs[:, :, j:] = ff @ t.ravel()
+    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=2, axis2=3))).max(axis=1)     # (B, J + L)
     scale[scale == 0] = 1.0
-    g = gram / np.outer(scale, scale)
-    r = rhs / scale
+    g = gram / (scale[:, None, :, None] * scale[:, None, None, :])
+    r = rhs / scale[:, None, :]
     # a column that is all but zero (a glare point the window barely sees) must not blow up the fit
     g += 1e-10 * np.eye(j + l)
     coef = np.linalg.solve(g, r[..., None])[..., 0]
-    explained = np.einsum("sj,sj->s", r, coef)
-    res = np.clip((total - explained) / total, 0.0, 1.0)
-    k = int(np.argmin(res))
+    res = np.clip((total - np.einsum("bsj,bsj->bs", r, coef)) / total, 0.0, 1.0)
+    k = np.argmin(res, axis=1)
     offsets = np.r_[0:shift + 1, -shift:0]
     dy, dx = np.unravel_index(k, (2 * shift + 1, 2 * shift + 1))
-    return float(res[k]), int(offsets[dy]), int(offsets[dx])
+    best = res[np.arange(nb), k]
+    if single:
+        return float(best[0]), int(offsets[dy[0]]), int(offsets[dx[0]])
+    return best, offsets[dy], offsets[dx]

@@ -116,3 +116,16 @@ def test_phase_free_mismatch_bad_inputs():
     with pytest.raises(ValueError, match="fields must have shape"):
         mismatch.phase_free_mismatch(f[:, :40], obs)
     assert mismatch.phase_free_mismatch(f, np.ones_like(obs)) == (1.0, 0, 0)
+
+
+def test_phase_free_mismatch_of_a_batch_equals_one_call_per_candidate():
+    rng = np.random.default_rng(8)
+    batch = np.array([_two_glare_points(freq=f) for f in (0.5, 0.6, 0.7)])
+    fixed = rng.random((1,) + batch.shape[2:])
+    obs = np.roll(np.abs(batch[1, 0] + batch[1, 1]) ** 2, 1, axis=1) + 0.3 * fixed[0]
+    obs = obs + rng.normal(0, 0.01, obs.shape)
+    res, dy, dx = mismatch.phase_free_mismatch(batch, obs, fixed, shift=2)
+    for b, f in enumerate(batch):
+        one = mismatch.phase_free_mismatch(f, obs, fixed, shift=2)
+        assert res[b] == pytest.approx(one[0], rel=1e-9) and (dy[b], dx[b]) == one[1:]
+    assert int(np.argmin(res)) == 1
