@@ -43,7 +43,7 @@ import time
 import numpy as np
 
 from . import mismatch
-from .render import render
+from .render import render, render_each
 from .scene import Emitters, Particles, illumination_phase
 
 __all__ = ["fit_particle", "ParticleFit", "FitSettings", "LOCAL_ALGORITHMS"]
@@ -339,22 +339,43 @@ class _Problem:
         brightness) unless ``free_amplitude``, which also fits the particle's share of the
         fringe-free and own-fringe images.
         """
-        x, y, z, d = p
         self.evals += 1
         kw = dict(window=self.window, precision=self.st.precision, backend=self.st.backend,
                   queue=self.st.queue, terms=self.st.terms)
-        part = Particles(x, y, z, d)
+        raw = render(self.system, Particles(*p), self.shape, mode=self._raw_mode(mode), **kw)
+        return self._finish(p, mode, raw, beta)
+
+    def _render_many(self, ps, mode):
+        """``[self._render(p, mode) for p in ps]`` as an array (B, M, N), the particles rendered
+        in one :func:`ipicl.render_each` call where the backend is numpy (float64 either way)."""
+        ps = np.asarray(ps, dtype=np.float64).reshape(-1, 4)
+        if self.st.backend != "numpy":
+            return np.array([self._render(p, mode) for p in ps])
+        self.evals += len(ps)
+        raw = render_each(self.system, Particles(*ps.T), self.shape, mode=self._raw_mode(mode),
+                          window=self.window, terms=self.st.terms)
+        return np.array([self._finish(p, mode, r) for p, r in zip(ps, raw)])
+
+    def _raw_mode(self, mode):
+        if mode == "own":
+            return "intensity"
+        if mode == "intensity" and self.background is not None:
+            return "field"
+        return mode
+
+    def _finish(self, p, mode, img, beta=None):
+        """:meth:`_render`'s image from the particle's own render ``img`` (of ``_raw_mode(mode)``)."""
+        x, y, z, d = p
         bg = self.background
         free = bg is not None and self.st.free_amplitude
         if mode == "own":
             # each particle's own fringes, no cross-interference between particles (see p_dia)
-            img = render(self.system, part, self.shape, mode="intensity", **kw)
             if bg is not None:
                 img = (self._share(img, bg.own, self._power_target, 2) if free else 1.0) * img + bg.own
             return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
             # in place: every full-snippet pass saved counts at tens of thousands of evaluations
-            f = render(self.system, part, self.shape, mode="field", **kw)
+            f = img
             f *= np.exp(-1j * piston_phase(self.system, x, z))
             if beta is None:
                 beta = self._fit_coupling(f)
@@ -363,14 +384,12 @@ class _Problem:
             g += bg.field
             img = g.real * g.real
             img += g.imag * g.imag
-        else:
-            img = render(self.system, part, self.shape, mode=mode, **kw)
-            if bg is not None:
-                if free:
-                    power = 2 if mode == "incoherent_intensity" else 1
-                    img = self._share(img, bg.incoherent, self._power_target if power == 2 else self._modulus_target,
-                                      power) * img
-                img = img + bg.incoherent
+        elif bg is not None:
+            if free:
+                power = 2 if mode == "incoherent_intensity" else 1
+                img = self._share(img, bg.incoherent, self._power_target if power == 2 else self._modulus_target,
+                                  power) * img
+            img = img + bg.incoherent
         if self.st.observable == "modulus" and mode == "intensity":
             return np.sqrt(img)
         return img
@@ -460,6 +479,15 @@ class _Problem:
         """Least-squares residual of the image with interference (``mismatch.residual_mismatch``)."""
         return mismatch.residual_mismatch(self._render(p, "intensity"), self.obs)
 
+    def p_residual_many(self, ps):
+        """:meth:`p_residual` of each of ``ps`` (B, 4): ndarray (B,)."""
+        return np.atleast_1d(mismatch.residual_mismatch(self._render_many(ps, "intensity"), self.obs))
+
+    def p_dia_many(self, ps):
+        """:meth:`p_dia` of each of ``ps`` (B, 4): ndarray (B,)."""
+        return np.atleast_1d(mismatch.diameter_mismatch(self._render_many(ps, "own"), self.obs, self.st.pad,
+                                                        self.obs_spec))
+
     def p_residual_others(self):
         """``residual_mismatch`` of the model without this particle: the others only (1 without them)."""
         if self.background is None:
@@ -544,7 +572,7 @@ def _global_diameter(prob, st, base=None):
                          global_search=True)
         return [float(d[0])]
     ds = np.linspace(lo, hi, st.grid_steps)
-    vals = np.array([f(d) for d in ds])
+    vals = prob.p_dia_many(np.column_stack([np.broadcast_to(base, (ds.size, 3)), ds]))
     minima = _grid_minima(vals, st.grid_candidates)
     step = ds[1] - ds[0] if ds.size > 1 else hi - lo
     found = []
@@ -555,21 +583,49 @@ def _global_diameter(prob, st, base=None):
     return [d for _, d in sorted(found)]
 
 
+# bytes of complex fields that one batched render of the phase-free scan may hold
+_FIELD_BYTES = 64 << 20
+
+
 def _glare_fields(prob, p, dx=(0.0,)):
     """Field (K, M, N) of each of the K glare points of the particle at p on the snippet, for the
     particle moved by each of ``dx`` (m) in x: a list, one array per move.
 
     Their common phase is whatever the renderer gives: only ``|f_k|^2`` and ``f_k f_l*`` are used.
     """
-    x, y, z, d = p
-    em = Particles(x, y, z, d).emitters(prob.system)
-    kw = dict(window=prob.window, precision=prob.st.precision, backend=prob.st.backend, queue=prob.st.queue,
-              terms=prob.st.terms)
-    out = []
-    for move in dx:
-        prob.evals += 1
-        one = [Emitters(em.x[k] + move, em.y[k], em.z[k], em.amplitude[k], 0) for k in range(len(em))]
-        out.append(np.array([render(prob.system, e, prob.shape, mode="field", **kw) for e in one]))
+    return _glare_fields_many(prob, [p], [dx])[0]
+
+
+def _glare_fields_many(prob, ps, moves):
+    """:func:`_glare_fields` of each particle ``ps[i]`` with its own moves ``moves[i]``: a list
+    of lists, every glare point of every move rendered in one :func:`ipicl.render_each` call
+    (numpy backend; one :func:`ipicl.render` call each otherwise)."""
+    ps = np.asarray(ps, dtype=np.float64).reshape(-1, 4)
+    em = Particles(*ps.T).emitters(prob.system)
+    xs, ys, zs, amps, owner = [], [], [], [], []
+    for i, dx in enumerate(moves):
+        k = em.group == i
+        for j, move in enumerate(dx):
+            prob.evals += 1
+            xs.append(em.x[k] + move)
+            ys.append(em.y[k])
+            zs.append(em.z[k])
+            amps.append(em.amplitude[k])
+            owner.append((i, j, int(k.sum())))
+    x, y, z, amp = (np.concatenate(v) for v in (xs, ys, zs, amps))
+    if prob.st.backend == "numpy":
+        fields = render_each(prob.system, Emitters._built(x, y, z, amp, np.arange(x.size)), prob.shape,
+                             mode="field", window=prob.window, terms=prob.st.terms)
+    else:
+        kw = dict(window=prob.window, precision=prob.st.precision, backend=prob.st.backend,
+                  queue=prob.st.queue, terms=prob.st.terms)
+        fields = np.array([render(prob.system, Emitters(x[e], y[e], z[e], amp[e], 0), prob.shape,
+                                  mode="field", **kw) for e in range(x.size)])
+    out = [[None] * len(dx) for dx in moves]
+    start = 0
+    for i, j, n in owner:
+        out[i][j] = fields[start:start + n]
+        start += n
     return out
 
 
@@ -606,14 +662,19 @@ def _phase_free_candidates(prob, st, base, shift=1):
     # thirds of the grid of P_dia (on table 1's 28 outliers as many were left, 5, as with all of it)
     ds = np.linspace(lo, hi, max(2 * st.grid_steps // 3, 2))
     scanned = []
-    for d in ds:
-        # half-pixel steps in x too: the PI's place in x moves with d (tens of um of d per pixel
-        # for the bubble preset), so an integer grid alone would put the minimum beside the truth
-        p = at(d)
-        moves = _glare_fields(prob, p, (0.0, at(d, 0, 0.5)[0] - p[0]))
-        v, dy, dx = mismatch.phase_free_mismatch(np.array(moves), target, fixed, shift)
-        h = int(np.argmin(v))
-        scanned.append((float(v[h]), int(dy[h]), int(dx[h]) + 0.5 * h))
+    # half-pixel steps in x too: the PI's place in x moves with d (tens of um of d per pixel
+    # for the bubble preset), so an integer grid alone would put the minimum beside the truth
+    ps = [at(d) for d in ds]
+    # a few diameters per render call: the fields of a whole grid of a large window would
+    # take hundreds of MB
+    chunk = max(1, _FIELD_BYTES // (8 * 16 * prob.obs.size))
+    for c0 in range(0, ds.size, chunk):
+        part = ps[c0:c0 + chunk]
+        moves = [(0.0, at(d, 0, 0.5)[0] - p[0]) for d, p in zip(ds[c0:c0 + chunk], part)]
+        for fields in _glare_fields_many(prob, part, moves):
+            v, dy, dx = mismatch.phase_free_mismatch(np.array(fields), target, fixed, shift)
+            h = int(np.argmin(v))
+            scanned.append((float(v[h]), int(dy[h]), int(dx[h]) + 0.5 * h))
     vals = np.array([v for v, _, _ in scanned])
     minima = _grid_minima(vals, st.grid_candidates)
     step = ds[1] - ds[0] if ds.size > 1 else hi - lo
@@ -814,7 +875,8 @@ def _polish_residual(prob, st, p2, alternatives=()):
         ds = ds[(ds >= lo_all[3]) & (ds <= hi_all[3])]
         if not ds.size:
             return p
-        return np.r_[p[:3], ds[int(np.argmin([fun(np.r_[p[:3], d]) for d in ds]))]]
+        vals = prob.p_residual_many(np.column_stack([np.broadcast_to(p[:3], (ds.size, 3)), ds]))
+        return np.r_[p[:3], ds[int(np.argmin(vals))]]
 
     def lattice(p):
         """Best start on a (z, d) lattice over the whole z interval.
@@ -834,7 +896,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
         pts = [np.r_[p[:2], z, p[3] * abs(float(prob.system.b_tot(z))) / b0 + k * per / 4]
                for z in zs for k in range(-2, 2)]
         pts = [q for q in pts if lo_all[3] <= q[3] <= hi_all[3]] or [p]
-        vals = np.array([fun(q) for q in pts])
+        vals = prob.p_residual_many(pts)
         best = [pts[i] for i in np.argsort(vals)[:3]]
         fits = [local(q, max(10, st.polish_evals // 4)) for q in best]
         return min(fits, key=lambda r: r[1])[0]

@@ -28,7 +28,7 @@ from . import mismatch
 from ._parallel import process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
                   _solve, _gauss_newton_covariance, piston_phase, snippet_window)
-from .render import footprints, render
+from .render import footprints, render, render_each
 from .scene import Emitters, Particles
 
 __all__ = ["fit_frame", "FrameFit", "overlap_clusters"]
@@ -118,11 +118,16 @@ def _background(system, shape, window, others, st, coupling=None):
     em = Emitters(em.x[reach], em.y[reach], em.z[reach], amp, em.group[reach])
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
+    present, local = np.unique(em.group, return_inverse=True)
+    if st.backend == "numpy":
+        fields = render_each(system, Emitters(em.x, em.y, em.z, em.amplitude, local), shape, mode="field",
+                             window=window, terms=st.terms)
+    else:
+        fields = [render(system, Emitters(em.x[local == i], em.y[local == i], em.z[local == i],
+                                          em.amplitude[local == i], 0), shape, mode="field", **kw)
+                  for i in range(present.size)]
     own = field = 0
-    for g in np.unique(em.group):
-        sel = em.group == g
-        f = render(system, Emitters(em.x[sel], em.y[sel], em.z[sel], em.amplitude[sel], em.group[sel]),
-                   shape, mode="field", **kw)
+    for g, f in zip(present, fields):
         own = own + f.real ** 2 + f.imag ** 2
         if coupling is not None:
             f = f * np.exp(1j * (np.angle(coupling[g]) - piston_phase(system, others.x[g], others.z[g])))

@@ -32,7 +32,7 @@ import numpy as np
 from . import _cl
 from .aperture import _expansion
 
-__all__ = ["render", "MODES", "footprints"]
+__all__ = ["render", "render_each", "MODES", "footprints"]
 
 MODES = ("intensity", "modulus", "field", "incoherent_intensity", "incoherent_modulus")
 _MODE_CODE = {m: i for i, m in enumerate(MODES)}
@@ -194,10 +194,13 @@ def _footprint_weight(cols, b, cc, rad_c):
     return np.maximum(w, 0.0, out=w)
 
 
-def _render_numpy(geo, mode):
+def _render_numpy(geo, mode, groups=None, n_groups=1):
+    """The float64 reference: (rows, cols), or (n_groups, rows, cols) with emitter ``e`` of
+    ``geo`` added to image ``groups[e]``."""
     nrf, ncf = geo.shape_fine
     coherent = mode in ("intensity", "modulus", "field")
-    acc = np.zeros((nrf, ncf), np.complex128 if coherent else np.float64)
+    dtype = np.complex128 if coherent else np.float64
+    acc = np.zeros((nrf, ncf) if groups is None else (n_groups, nrf, ncf), dtype)
     rows_key = Y = b = None
     for e in range(len(geo)):
         c_lo = max(0, int(np.ceil(geo.cc[e] - geo.rad_c[e])))
@@ -215,7 +218,7 @@ def _render_numpy(geo, mode):
             b = (((np.arange(r_lo, r_hi, dtype=np.float64) - geo.rc[e]) / geo.rad_r[e]) ** 2)[:, None]
         f = Y.T @ X
         f *= _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), b, geo.cc[e], geo.rad_c[e])
-        view = acc[r_lo:r_hi, c_lo:c_hi]
+        view = (acc if groups is None else acc[groups[e]])[r_lo:r_hi, c_lo:c_hi]
         if coherent:
             view += f
         elif mode == "incoherent_intensity":
@@ -476,4 +479,80 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
     if s > 1:
         nr, nc = region[2], region[3]
         img = img.reshape(nr, s, nc, s).mean(axis=(1, 3))
+    return img
+
+
+def render_each(system, scene, shape=None, *, mode="intensity", window=None, oversample=1, terms=10,
+                footprint=1.25, margin=8.0):
+    """One image per group (particle, tracer or emitter group) of ``scene``, each alone, at once.
+
+    What the float64 numpy path of :func:`render` with ``groups=[g]`` gives for every group
+    ``g`` in turn, in one call: the optimisers' grids and scans evaluate tens to hundreds of
+    candidate particles on one window, and one render call each spends more on the glare
+    points and the per-emitter set-up than on the fields. Here the glare points of all groups
+    are found in one vectorised call and the set-up is done once; each emitter is then added
+    to its group's image over its own footprint, as in :func:`render`.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+        The optical set-up.
+    scene : Tracers, Particles or Emitters
+        ``G`` groups: the particles (tracers) of a Particles (Tracers), or the distinct
+        ``group`` values of an Emitters, which must be ``0 .. G-1``.
+    shape, window, oversample, terms, footprint, margin
+        As in :func:`render`.
+    mode : str
+        One of ``MODES``, as in :func:`render`.
+
+    Returns
+    -------
+    ndarray of shape (G, rows, cols)
+        float64 (complex128 for ``mode="field"``); image ``g`` is group ``g``'s alone (zero
+        where no emitter of it reaches the window).
+
+    Raises
+    ------
+    ValueError
+        As :func:`render`; and if an Emitters' groups are not ``0 .. G-1``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> import ipicl
+    >>> from ipicl import presets
+    >>> s = presets.bubble_tank()
+    >>> p = ipicl.Particles([0.0, 1e-5], 0.0, 4e-3, [80e-6, 90e-6])
+    >>> each = ipicl.render_each(s, p, shape=(96, 96))
+    >>> one = ipicl.render(s, p, shape=(96, 96), groups=[1], backend="numpy")
+    >>> each.shape, bool(np.allclose(each[1], one, rtol=1e-10, atol=0))
+    ((2, 96, 96), True)
+    """
+    oversample, footprint, margin = _check_args(mode, "double", oversample, footprint, margin, terms)
+    if not hasattr(scene, "emitters"):
+        raise ValueError(f"scene must be Tracers, Particles or Emitters, got {type(scene).__name__}")
+    shape, region = _region(system, shape, window)
+    em = scene.emitters(system)
+    if hasattr(scene, "group"):
+        n_groups = int(em.group.max()) + 1 if len(em) else 0
+        if len(em) and (em.group.min() < 0 or np.unique(em.group).size != n_groups):
+            raise ValueError("scene.group must hold the integers 0 .. G-1 (each group at least once)")
+    else:
+        n_groups = len(scene)
+    geo = _Geometry(system, em, shape, region, int(oversample), terms, footprint, margin)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
+        img = _render_numpy(geo, mode, em.group[geo.index], n_groups)
+    if mode == "field":
+        ck, x2_0, y2_0, dx = geo.field_phase
+        nr, nc = img.shape[1:]
+        # separable, as in _apply_field_phase
+        img *= np.exp(1j * np.mod(ck * (y2_0 + dx * np.arange(nr)) ** 2, 2 * np.pi))[None, :, None]
+        img *= np.exp(1j * np.mod(ck * (x2_0 + dx * np.arange(nc)) ** 2, 2 * np.pi))[None, None, :]
+    if not np.isfinite(img).all():
+        raise ValueError("amplitude: the rendered values overflow (|amplitude| too large for the field scale)")
+    if mode == "field":
+        return img
+    s = int(oversample)
+    if s > 1:
+        img = img.reshape(n_groups, region[2], s, region[3], s).mean(axis=(2, 4))
     return img

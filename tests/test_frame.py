@@ -303,3 +303,28 @@ def test_lone_particle_on_a_bound_gets_its_basins_screened_again():
     box = ipicl.Box(col[12] + err[0], row[12] + err[1], system.d_pi(truth.z[12]) / system.pixel_pitch + err[2])
     res = ipicl.fit_frame(img, system, [box])
     assert abs(res.particles.d[0] - truth.d[12]) < 2e-6
+
+
+@pytest.mark.parametrize("free_amplitude", [False, True])
+def test_batched_evaluations_equal_one_at_a_time(free_amplitude):
+    # the global grids and scans render their candidates in one call (render_each): the same
+    # values as one render each, with the others' cached background and without it
+    system = presets.bubble_tank()
+    shape = (200, 240)
+    img, truth = synth.dense_frame(system, n=4, shape=shape, seed=5, noise_var=0.01)
+    boxes = true_boxes(system, truth, shape)
+    st = FitSettings(free_amplitude=free_amplitude)
+    window = snippet_window(shape, boxes[0], 1.0)
+    bg = _background(system, shape, window, truth[[1, 2, 3]], st)
+    assert bg is not None
+    rng = np.random.default_rng(3)
+    p = np.array([truth.x[0], truth.y[0], truth.z[0], truth.d[0]])
+    ps = p + rng.normal(0, 1, (7, 4)) * np.array([5e-6, 5e-6, 20e-6, 3e-6])
+    for background in (bg, None):
+        prob = _Problem(img, system, boxes[0], 1.0, st, background=background, window=window)
+        loop_res = np.array([prob.p_residual(q) for q in ps])
+        loop_dia = np.array([prob.p_dia(q) for q in ps])
+        evals = prob.evals
+        np.testing.assert_allclose(prob.p_residual_many(ps), loop_res, rtol=1e-10, atol=0)
+        np.testing.assert_allclose(prob.p_dia_many(ps), loop_dia, rtol=1e-10, atol=0)
+        assert prob.evals == 2 * evals

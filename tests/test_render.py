@@ -233,3 +233,51 @@ def test_per_group_images_add_up(queue):
     alone = ipicl.render(system, scene[1], shape, mode="field", backend="numpy")
     group = ipicl.render(system, scene, shape, mode="field", backend="numpy", groups=[1])
     assert rel_l2(group, alone) < 1e-12
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("oversample", [1, 2])
+def test_render_each_equals_one_render_per_group(mode, oversample):
+    if mode == "field" and oversample > 1:
+        pytest.skip("field mode has no oversampling")
+    system = presets.bubble_tank()
+    rng = np.random.default_rng(5)
+    n = 9
+    # particles of different sizes, some reaching past the window's edge and one entirely
+    # outside it
+    col = np.r_[rng.uniform(20, 100, n - 1), 400.0]
+    row = np.r_[rng.uniform(20, 80, n - 1), 300.0]
+    z = rng.uniform(2e-3, 6e-3, n)
+    x, y = system.from_pixels(col, row, z, (300, 400))
+    scene = ipicl.Particles(x, y, z, rng.uniform(30e-6, 280e-6, n))
+    window = (10, 15, 90, 110)
+    each = ipicl.render_each(system, scene, (300, 400), mode=mode, window=window, oversample=oversample)
+    assert each.shape == (n, 90, 110)
+    for g in range(n):
+        one = ipicl.render(system, scene, (300, 400), mode=mode, window=window, oversample=oversample,
+                           backend="numpy", groups=[g])
+        if g == n - 1:
+            assert not np.any(each[g]) and not np.any(one)
+        else:
+            assert np.any(one)
+            assert rel_l2(each[g], one) < 1e-12
+
+
+def test_render_each_emitter_groups():
+    system = presets.bubble_tank()
+    em = ipicl.Particles([0.0, 2e-5], 0.0, 4e-3, [150e-6, 90e-6]).emitters(system)
+    glare = ipicl.Emitters(em.x, em.y, em.z, em.amplitude, np.arange(len(em)))
+    fields = ipicl.render_each(system, glare, (128, 128), mode="field")
+    both = ipicl.render(system, em, (128, 128), mode="field", backend="numpy")
+    assert rel_l2(fields.sum(axis=0), both) < 1e-12
+    # groups of unequal size, not sorted
+    em3 = ipicl.Particles([0.0, 2e-5, -3e-5], [0.0, 1e-5, 0.0], [3e-3, 4e-3, 5e-3],
+                          [150e-6, 90e-6, 40e-6]).emitters(system)
+    groups = np.array([2, 0, 0, 1, 0, 2])
+    mixed = ipicl.Emitters(em3.x, em3.y, em3.z, em3.amplitude, groups)
+    each = ipicl.render_each(system, mixed, (128, 128))
+    for g in range(3):
+        assert rel_l2(each[g], ipicl.render(system, mixed, (128, 128), backend="numpy", groups=[g])) < 1e-12
+    with pytest.raises(ValueError, match="group"):
+        ipicl.render_each(system, ipicl.Emitters(em.x, em.y, em.z, em.amplitude, 2 * np.arange(len(em))),
+                          (128, 128))
