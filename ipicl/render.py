@@ -27,6 +27,8 @@ diffraction lengths ``lambda B2 / D_a``; its field is weighted by ``clip((1 - rh
 its edge, so no pixel's value jumps with rounding. Both backends apply the same footprint.
 """
 
+import functools
+
 import numpy as np
 
 from . import _cl
@@ -377,16 +379,23 @@ def _finish(out, mode):
     return np.ascontiguousarray(out)
 
 
-def _apply_field_phase(field, geo):
-    ck, x2_0, y2_0, dx = geo.field_phase
-    nr, nc = field.shape
-    x2 = x2_0 + dx * np.arange(nc)
-    y2 = y2_0 + dx * np.arange(nr)
+@functools.lru_cache(maxsize=64)
+def _field_phase_factors(ck, x2_0, y2_0, dx, nr, nc):
+    """Row (nr,) and column (nc,) factors of the quadratic field phase, read-only: a fit renders
+    one window tens of thousands of times."""
     # separable: one complex exponential per row and per column, not per pixel
-    ex = np.exp(1j * np.mod(ck * x2 ** 2, 2 * np.pi))
-    ey = np.exp(1j * np.mod(ck * y2 ** 2, 2 * np.pi))
+    ey = np.exp(1j * np.mod(ck * (y2_0 + dx * np.arange(nr)) ** 2, 2 * np.pi))
+    ex = np.exp(1j * np.mod(ck * (x2_0 + dx * np.arange(nc)) ** 2, 2 * np.pi))
+    ey.setflags(write=False)
+    ex.setflags(write=False)
+    return ey, ex
+
+
+def _apply_field_phase(field, geo):
+    """``field`` (..., rows, cols) times the quadratic phase common to all emitters."""
+    ey, ex = _field_phase_factors(*geo.field_phase, *field.shape[-2:])
     out = field * ey[:, None]
-    out *= ex[None, :]
+    out *= ex
     return out
 
 
@@ -468,7 +477,8 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
             img = _render_numpy(geo, mode)
     if mode == "field":
         img = _apply_field_phase(img, geo)
-        probe = float(np.abs(img).max()) if img.size else 0.0
+        # the real and imaginary parts' extremes: no pass of complex moduli
+        probe = float(np.abs(img.view(np.float64)).max()) if img.size else 0.0
     else:
         probe = float(img.max()) if img.size else 0.0
     if not np.isfinite(probe):
@@ -543,11 +553,7 @@ def render_each(system, scene, shape=None, *, mode="intensity", window=None, ove
     with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
         img = _render_numpy(geo, mode, em.group[geo.index], n_groups)
     if mode == "field":
-        ck, x2_0, y2_0, dx = geo.field_phase
-        nr, nc = img.shape[1:]
-        # separable, as in _apply_field_phase
-        img *= np.exp(1j * np.mod(ck * (y2_0 + dx * np.arange(nr)) ** 2, 2 * np.pi))[None, :, None]
-        img *= np.exp(1j * np.mod(ck * (x2_0 + dx * np.arange(nc)) ** 2, 2 * np.pi))[None, None, :]
+        img = _apply_field_phase(img, geo)
     if not np.isfinite(img).all():
         raise ValueError("amplitude: the rendered values overflow (|amplitude| too large for the field scale)")
     if mode == "field":
