@@ -288,6 +288,11 @@ def piston_phase(system, x, z):
     return np.mod(np.mod(k_n * z, 2 * np.pi) + illumination_phase(system, x, z), 2 * np.pi)
 
 
+# bytes of complex fields that one batched render (``ipicl.render_each``) of a grid or scan may
+# hold: tens of candidates of a 100 x 100 px snippet, a few of the largest
+_BATCH_BYTES = 16 << 20
+
+
 class _Problem:
     """Snippet, bounds and objective functions of one particle."""
 
@@ -355,6 +360,15 @@ class _Problem:
         raw = render_each(self.system, Particles(*ps.T), self.shape, mode=self._raw_mode(mode),
                           window=self.window, terms=self.st.terms)
         return np.array([self._finish(p, mode, r) for p, r in zip(ps, raw)])
+
+    def _each(self, ps, mode, functional):
+        """``functional`` (batch -> (B,)) of the images of ``ps`` (B, 4), rendered a chunk at a
+        time: tens of candidates of a 100 x 100 px snippet per call amortise the overhead and
+        bound the memory."""
+        ps = np.asarray(ps, dtype=np.float64).reshape(-1, 4)
+        chunk = max(1, _BATCH_BYTES // (16 * self.obs.size))
+        return np.concatenate([np.atleast_1d(functional(self._render_many(ps[a:a + chunk], mode)))
+                               for a in range(0, len(ps), chunk)])
 
     def _raw_mode(self, mode):
         if mode == "own":
@@ -481,12 +495,12 @@ class _Problem:
 
     def p_residual_many(self, ps):
         """:meth:`p_residual` of each of ``ps`` (B, 4): ndarray (B,)."""
-        return np.atleast_1d(mismatch.residual_mismatch(self._render_many(ps, "intensity"), self.obs))
+        return self._each(ps, "intensity", lambda imgs: mismatch.residual_mismatch(imgs, self.obs))
 
     def p_dia_many(self, ps):
         """:meth:`p_dia` of each of ``ps`` (B, 4): ndarray (B,)."""
-        return np.atleast_1d(mismatch.diameter_mismatch(self._render_many(ps, "own"), self.obs, self.st.pad,
-                                                        self.obs_spec))
+        return self._each(ps, "own", lambda imgs: mismatch.diameter_mismatch(imgs, self.obs, self.st.pad,
+                                                                             self.obs_spec))
 
     def p_residual_others(self):
         """``residual_mismatch`` of the model without this particle: the others only (1 without them)."""
@@ -583,8 +597,6 @@ def _global_diameter(prob, st, base=None):
     return [d for _, d in sorted(found)]
 
 
-# bytes of complex fields that one batched render of the phase-free scan may hold
-_FIELD_BYTES = 64 << 20
 
 
 def _glare_fields(prob, p, dx=(0.0,)):
@@ -667,7 +679,7 @@ def _phase_free_candidates(prob, st, base, shift=1):
     ps = [at(d) for d in ds]
     # a few diameters per render call: the fields of a whole grid of a large window would
     # take hundreds of MB
-    chunk = max(1, _FIELD_BYTES // (8 * 16 * prob.obs.size))
+    chunk = max(1, _BATCH_BYTES // (8 * 16 * prob.obs.size))
     for c0 in range(0, ds.size, chunk):
         part = ps[c0:c0 + chunk]
         moves = [(0.0, at(d, 0, 0.5)[0] - p[0]) for d, p in zip(ds[c0:c0 + chunk], part)]
