@@ -30,6 +30,7 @@ SETTINGS = [
     ("SSIM polish + 1 restart (previous default)", dict(polish_functional="ssim", ensemble=1)),
     ("posterior mean over branches", dict(estimate="mean")),
     ("2 neighbour branches per side", dict(branches=2)),
+    ("branches walked while within dchi2 4 of the best", dict(branch_dchi2=4.0)),
     ("no neighbour branches", dict(branches=0)),
     ("polish budget 40", dict(polish_evals=40)),
     ("grid 30", dict(grid_steps=30)),

@@ -89,8 +89,11 @@ class FitSettings:
         Residual polish: start from the best point of a (z, d) lattice scan over the whole z
         interval (branches of the fringe phase), not only from stage 1's z.
     branches : int
-        Neighbouring fringe branches fitted on each side of the best one (residual polish; the
-        walk goes on past them while the outermost is still the best). 0: none.
+        Neighbouring fringe branches fitted on each side of the best one (residual polish). 0: none.
+    branch_dchi2 : float
+        The walk goes on past ``branches``, up to 3 more per side, while the outermost branch's
+        chi-square is within this of the best branch's (0: only while it is the best). Branches
+        that close carry likelihood weight (``exp(-dchi2 / 2)``) into the uncertainty of d and z.
     estimate : {"mean", "map"}
         Residual polish: report the likelihood-weighted mean over the fitted branches, or the best
         branch.
@@ -137,6 +140,7 @@ class FitSettings:
     polish_functional: str = "residual"
     lattice: bool = True
     branches: int = 1
+    branch_dchi2: float = 0.0
     estimate: str = "map"
     ensemble: int = 0
     pad: int = 2
@@ -167,6 +171,8 @@ class FitSettings:
             raise ValueError(f"polish_functional must be 'residual' or 'ssim', got {self.polish_functional!r}")
         if self.estimate not in ("mean", "map"):
             raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
+        if not (np.isfinite(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
+            raise ValueError(f"branch_dchi2 must be in [0, 100] (chi-square), got {self.branch_dchi2!r}")
         if int(self.branches) != self.branches or not 0 <= self.branches <= 20:
             raise ValueError(f"branches must be an integer in [0, 20], got {self.branches!r}")
         if self.global_search not in ("grid", "direct"):
@@ -940,6 +946,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
         if fp < best_f:
             best_p, best_f = p, fp
     cands = [(best_p, best_f)]
+    n_eff = max(prob.obs.size - 6, 1)
     if period and st.branches > 0:
         budget = max(10, st.polish_evals // 2)
         for sgn in (-1.0, 1.0):
@@ -953,12 +960,12 @@ def _polish_residual(prob, st, p2, alternatives=()):
                 cands.append((p, fp))
                 # the next branch continues along the valley the last step found (z moves with d)
                 step, prev = p - prev, p
-                if k >= st.branches and fp > min(f for _, f in cands):
+                f_best = max(min(f for _, f in cands), 1e-300)
+                if k >= st.branches and (fp - f_best) / f_best * n_eff > st.branch_dchi2:
                     break
     ps = np.array([c[0] for c in cands])
     fs = np.array([c[1] for c in cands])
     i_map = int(np.argmin(fs))
-    n_eff = max(prob.obs.size - 6, 1)
     f_min = max(fs[i_map], 1e-300)
     w = np.exp(-0.5 * n_eff * (fs - fs[i_map]) / f_min)
     w /= w.sum()
