@@ -70,6 +70,8 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(estimate="median"), "estimate"),
     (dict(branches=-1), "branches"),
     (dict(branches=1.5), "branches"),
+    (dict(branch_dchi2=-1.0), "branch_dchi2"),
+    (dict(branch_dchi2=float("nan")), "branch_dchi2"),
 ])
 def test_bad_inputs(kwargs, match):
     system = presets.bubble_tank()
@@ -185,3 +187,29 @@ def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_searc
     assert abs(fit.d - d) < 1e-6
     px = system.object_pixel_size
     assert abs(fit.x - p.x[0]) < 0.5 * px and abs(fit.y - p.y[0]) < 0.5 * px
+
+
+def test_branches_within_dchi2_widen_the_d_uncertainty_to_cover_a_wrong_branch():
+    # table 1's draw 39 (seed 20299): at the paper's noise the data prefer a branch 3 fringe
+    # periods (1.07 um) from the truth (bench/results/branches.md); walking on past the first
+    # neighbour while the branches stay within a chi-square of 4 weighs them into the uncertainty
+    system = presets.bubble_tank()
+    rng = np.random.default_rng(20260 + 39)
+    p = synth.random_particles(rng, 1)
+    col, row = system.to_pixels(p.x, p.y, p.z)
+    d_px = system.d_pi(p.z[0]) / system.pixel_pitch
+    win = 0.5 * d_px * 1.3 + 12
+    r0, c0, n = int(row[0] - win), int(col[0] - win), int(2 * win) + 1
+    img = np.zeros(system.sensor_shape)
+    img[r0:r0 + n, c0:c0 + n] = ipicl.render(system, p, system.sensor_shape, window=(r0, c0, n, n), backend="numpy")
+    obs = synth.add_noise(img, rng, var=0.1)
+    err = rng.uniform(-1, 1, 3)
+    box = ipicl.Box(float(col[0]) + err[0], float(row[0]) + err[1], d_px + err[2])
+    near = fit_particle(obs, system, box, branch_dchi2=0.0)
+    walked = fit_particle(obs, system, box, branch_dchi2=4.0)
+    d_err = abs(near.d - p.d[0])
+    assert 0.5e-6 < d_err < 2e-6
+    # the same best branch, more branches weighed
+    assert walked.d == near.d and walked.evaluations > near.evaluations
+    assert d_err > 2 * near.uncertainty["d"]
+    assert d_err <= 2 * walked.uncertainty["d"]
