@@ -20,3 +20,13 @@ def command(script, argv):
     import shlex
 
     return shlex.join(["python", f"bench/{script}", *argv])
+
+
+def write_markdown(path, lines):
+    """Write ``lines`` as the Markdown file ``path`` (its folder made if needed) and echo them."""
+    from pathlib import Path as _Path
+
+    text = "\n".join(lines) + "\n"
+    _Path(path).parent.mkdir(parents=True, exist_ok=True)
+    _Path(path).write_text(text)
+    print(text)

@@ -94,10 +94,7 @@ def main():
                      f"{np.median(c):.2f} | {c.max():.2f} |")
     lines.append(f"| all | {len(dchi2)} | {(dchi2 < -1).sum()} | {(dchi2 > 1).sum()} | {(dchi2 > 4).sum()} | "
                  f"{np.median(dchi2):.2f} | {dchi2.max():.2f} |")
-    text = "\n".join(lines) + "\n"
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
-    print(text)
+    _host.write_markdown(args.out, lines)
 
 
 if __name__ == "__main__":

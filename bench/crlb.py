@@ -112,10 +112,7 @@ def main():
             med = np.median(s, axis=0)
             lines.append(f"| {var:g} | {name} | {m[0]:.3f} | {m[1]:.3f} | {m[2]:.2f} | {m[3]:.4f} | "
                          f"{med[2]:.2f} | {med[3]:.4f} |")
-    text = "\n".join(lines) + "\n"
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
-    print(text)
+    _host.write_markdown(args.out, lines)
 
 
 if __name__ == "__main__":

@@ -159,14 +159,11 @@ def test_significance_of_a_chi_square_gain():
     assert significance(1.0, 0.0, 100) == np.inf
 
 
-def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_search():
-    # table 1's draw 119 (bench/table1.py, seed 20379): a 60 um bubble 1.4 mm from focus, its
-    # fringes aliased; at the paper's noise the spectrum functional's two best basins are 106
-    # and 139 um, and the fit used to end 43 um off
-    from ipicl.fit import FitSettings, _global_diameter, _phase_free_candidates, _Problem
-
+def table1_draw(k):
+    """Draw ``k`` of bench/table1.py (seed 20260 + k) at the paper's noise: (system, particle,
+    image, +-1 px box), made as its ``make_case`` makes it."""
     system = presets.bubble_tank()
-    rng = np.random.default_rng(20260 + 119)
+    rng = np.random.default_rng(20260 + k)
     p = synth.random_particles(rng, 1)
     col, row = system.to_pixels(p.x, p.y, p.z)
     d_px = system.d_pi(p.z[0]) / system.pixel_pitch
@@ -176,7 +173,16 @@ def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_searc
     img[r0:r0 + n, c0:c0 + n] = ipicl.render(system, p, system.sensor_shape, window=(r0, c0, n, n), backend="numpy")
     obs = synth.add_noise(img, rng, var=0.1)
     err = rng.uniform(-1, 1, 3)
-    box = ipicl.Box(float(col[0]) + err[0], float(row[0]) + err[1], d_px + err[2])
+    return system, p, obs, ipicl.Box(float(col[0]) + err[0], float(row[0]) + err[1], d_px + err[2])
+
+
+def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_search():
+    # table 1's draw 119 (bench/table1.py, seed 20379): a 60 um bubble 1.4 mm from focus, its
+    # fringes aliased; at the paper's noise the spectrum functional's two best basins are 106
+    # and 139 um, and the fit used to end 43 um off
+    from ipicl.fit import FitSettings, _global_diameter, _phase_free_candidates, _Problem
+
+    system, p, obs, box = table1_draw(119)
     d = float(p.d[0])
     st = FitSettings()
     prob = _Problem(obs, system, box, 1.0, st)
@@ -193,18 +199,7 @@ def test_branches_within_dchi2_widen_the_d_uncertainty_to_cover_a_wrong_branch()
     # table 1's draw 39 (seed 20299): at the paper's noise the data prefer a branch 3 fringe
     # periods (1.07 um) from the truth (bench/results/branches.md); walking on past the first
     # neighbour while the branches stay within a chi-square of 4 weighs them into the uncertainty
-    system = presets.bubble_tank()
-    rng = np.random.default_rng(20260 + 39)
-    p = synth.random_particles(rng, 1)
-    col, row = system.to_pixels(p.x, p.y, p.z)
-    d_px = system.d_pi(p.z[0]) / system.pixel_pitch
-    win = 0.5 * d_px * 1.3 + 12
-    r0, c0, n = int(row[0] - win), int(col[0] - win), int(2 * win) + 1
-    img = np.zeros(system.sensor_shape)
-    img[r0:r0 + n, c0:c0 + n] = ipicl.render(system, p, system.sensor_shape, window=(r0, c0, n, n), backend="numpy")
-    obs = synth.add_noise(img, rng, var=0.1)
-    err = rng.uniform(-1, 1, 3)
-    box = ipicl.Box(float(col[0]) + err[0], float(row[0]) + err[1], d_px + err[2])
+    system, p, obs, box = table1_draw(39)
     near = fit_particle(obs, system, box, branch_dchi2=0.0)
     walked = fit_particle(obs, system, box, branch_dchi2=4.0)
     d_err = abs(near.d - p.d[0])
