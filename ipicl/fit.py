@@ -351,20 +351,20 @@ class _Problem:
         fringe-free and own-fringe images.
         """
         self.evals += 1
-        kw = dict(window=self.window, precision=self.st.precision, backend=self.st.backend,
-                  queue=self.st.queue, terms=self.st.terms)
-        raw = render(self.system, Particles(*p), self.shape, mode=self._raw_mode(mode), **kw)
+        raw = render(self.system, Particles(*p), self.shape, mode=self._raw_mode(mode), **self._render_kw())
         return self._finish(p, mode, raw, beta)
 
+    def _render_kw(self):
+        st = self.st
+        return dict(window=self.window, precision=st.precision, backend=st.backend, queue=st.queue,
+                    terms=st.terms)
+
     def _render_many(self, ps, mode):
-        """``[self._render(p, mode) for p in ps]`` as an array (B, M, N), the particles rendered
-        in one :func:`ipicl.render_each` call where the backend is numpy (float64 either way)."""
-        ps = np.asarray(ps, dtype=np.float64).reshape(-1, 4)
-        if self.st.backend != "numpy":
-            return np.array([self._render(p, mode) for p in ps])
+        """``[self._render(p, mode) for p in ps]`` (``ps`` of shape (B, 4)) as an array
+        (B, M, N), the particles rendered in one :func:`ipicl.render_each` call."""
         self.evals += len(ps)
         raw = render_each(self.system, Particles(*ps.T), self.shape, mode=self._raw_mode(mode),
-                          window=self.window, terms=self.st.terms)
+                          **self._render_kw())
         return np.array([self._finish(p, mode, r) for p, r in zip(ps, raw)])
 
     def _each(self, ps, mode, functional):
@@ -603,8 +603,6 @@ def _global_diameter(prob, st, base=None):
     return [d for _, d in sorted(found)]
 
 
-
-
 def _glare_fields(prob, p, dx=(0.0,)):
     """Field (K, M, N) of each of the K glare points of the particle at p on the snippet, for the
     particle moved by each of ``dx`` (m) in x: a list, one array per move.
@@ -616,8 +614,7 @@ def _glare_fields(prob, p, dx=(0.0,)):
 
 def _glare_fields_many(prob, ps, moves):
     """:func:`_glare_fields` of each particle ``ps[i]`` with its own moves ``moves[i]``: a list
-    of lists, every glare point of every move rendered in one :func:`ipicl.render_each` call
-    (numpy backend; one :func:`ipicl.render` call each otherwise)."""
+    of lists, every glare point of every move rendered in one :func:`ipicl.render_each` call."""
     ps = np.asarray(ps, dtype=np.float64).reshape(-1, 4)
     em = Particles(*ps.T).emitters(prob.system)
     xs, ys, zs, amps, owner = [], [], [], [], []
@@ -631,14 +628,8 @@ def _glare_fields_many(prob, ps, moves):
             amps.append(em.amplitude[k])
             owner.append((i, j, int(k.sum())))
     x, y, z, amp = (np.concatenate(v) for v in (xs, ys, zs, amps))
-    if prob.st.backend == "numpy":
-        fields = render_each(prob.system, Emitters._built(x, y, z, amp, np.arange(x.size)), prob.shape,
-                             mode="field", window=prob.window, terms=prob.st.terms)
-    else:
-        kw = dict(window=prob.window, precision=prob.st.precision, backend=prob.st.backend,
-                  queue=prob.st.queue, terms=prob.st.terms)
-        fields = np.array([render(prob.system, Emitters(x[e], y[e], z[e], amp[e], 0), prob.shape,
-                                  mode="field", **kw) for e in range(x.size)])
+    fields = render_each(prob.system, Emitters._built(x, y, z, amp, np.arange(x.size)), prob.shape,
+                         mode="field", **prob._render_kw())
     out = [[None] * len(dx) for dx in moves]
     start = 0
     for i, j, n in owner:
@@ -684,7 +675,7 @@ def _phase_free_candidates(prob, st, base, shift=1):
     # for the bubble preset), so an integer grid alone would put the minimum beside the truth
     ps = [at(d) for d in ds]
     # a few diameters per render call: the fields of a whole grid of a large window would
-    # take hundreds of MB
+    # take hundreds of MB (per diameter: 2 moves of up to 4 glare points, complex128)
     chunk = max(1, _BATCH_BYTES // (8 * 16 * prob.obs.size))
     for c0 in range(0, ds.size, chunk):
         part = ps[c0:c0 + chunk]

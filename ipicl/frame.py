@@ -119,13 +119,7 @@ def _background(system, shape, window, others, st, coupling=None):
     kw = dict(window=window, precision=st.precision, backend=st.backend, queue=st.queue, terms=st.terms)
     mode = "incoherent_intensity" if st.observable == "intensity" else "incoherent_modulus"
     present, local = np.unique(em.group, return_inverse=True)
-    if st.backend == "numpy":
-        fields = render_each(system, Emitters(em.x, em.y, em.z, em.amplitude, local), shape, mode="field",
-                             window=window, terms=st.terms)
-    else:
-        fields = [render(system, Emitters(em.x[local == i], em.y[local == i], em.z[local == i],
-                                          em.amplitude[local == i], 0), shape, mode="field", **kw)
-                  for i in range(present.size)]
+    fields = render_each(system, Emitters(em.x, em.y, em.z, em.amplitude, local), shape, mode="field", **kw)
     own = field = 0
     for g, f in zip(present, fields):
         own = own + f.real ** 2 + f.imag ** 2

@@ -399,6 +399,22 @@ def _apply_field_phase(field, geo):
     return out
 
 
+def _prepare(system, scene, shape, mode, precision, window, oversample, terms, footprint, margin, backend):
+    """Checked arguments of :func:`render` and :func:`render_each`: (oversample, footprint,
+    margin, frame shape, region, the scene's emitters)."""
+    oversample, footprint, margin = _check_args(mode, precision, oversample, footprint, margin, terms)
+    if backend not in (None, "opencl", "numpy"):
+        raise ValueError(f"backend must be None, 'opencl' or 'numpy', got {backend!r}")
+    if not hasattr(scene, "emitters"):
+        raise ValueError(f"scene must be Tracers, Particles or Emitters, got {type(scene).__name__}")
+    shape, region = _region(system, shape, window)
+    return int(oversample), footprint, margin, shape, region, scene.emitters(system)
+
+
+def _use_opencl(backend):
+    return backend == "opencl" or (backend is None and _cl.opencl_enabled())
+
+
 def render(system, scene, shape=None, *, mode="intensity", precision="single", queue=None,
            window=None, oversample=1, terms=10, footprint=1.25, margin=8.0, backend=None,
            fast_math=False, groups=None):
@@ -457,51 +473,49 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
     >>> img.shape
     (128, 128)
     """
-    oversample, footprint, margin = _check_args(mode, precision, oversample, footprint, margin, terms)
-    if backend not in (None, "opencl", "numpy"):
-        raise ValueError(f"backend must be None, 'opencl' or 'numpy', got {backend!r}")
-    if not hasattr(scene, "emitters"):
-        raise ValueError(f"scene must be Tracers, Particles or Emitters, got {type(scene).__name__}")
-    shape, region = _region(system, shape, window)
-    em = scene.emitters(system)
+    oversample, footprint, margin, shape, region, em = _prepare(
+        system, scene, shape, mode, precision, window, oversample, terms, footprint, margin, backend)
     if groups is not None:
         keep = np.isin(em.group, np.asarray(groups, dtype=np.int64))
         em = type(em)(em.x[keep], em.y[keep], em.z[keep], em.amplitude[keep], em.group[keep])
-    geo = _Geometry(system, em, shape, region, int(oversample), terms, footprint, margin)
-    use_cl = backend == "opencl" or (backend is None and _cl.opencl_enabled())
-    if use_cl:
+    geo = _Geometry(system, em, shape, region, oversample, terms, footprint, margin)
+    if _use_opencl(backend):
         q = _cl.get_queue(queue)
         img = _render_opencl(geo, mode, precision, q, terms, fast_math)
     else:
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
             img = _render_numpy(geo, mode)
+    return _checked_image(img, geo, mode, oversample)
+
+
+def _checked_image(img, geo, mode, s):
+    """The accumulated image(s) (..., rows s, cols s) as returned: the field phase applied
+    (``"field"``), overflow reported, ``s x s`` samples averaged per pixel."""
     if mode == "field":
         img = _apply_field_phase(img, geo)
         # the real and imaginary parts' extremes: no pass of complex moduli
-        probe = float(np.abs(img.view(np.float64)).max()) if img.size else 0.0
+        probe = max(float(np.abs(img.real).max()), float(np.abs(img.imag).max())) if img.size else 0.0
     else:
         probe = float(img.max()) if img.size else 0.0
     if not np.isfinite(probe):
         raise ValueError("amplitude: the rendered values overflow (|amplitude| too large for the field scale)")
-    if mode == "field":
-        return img
-    s = int(oversample)
     if s > 1:
-        nr, nc = region[2], region[3]
-        img = img.reshape(nr, s, nc, s).mean(axis=(1, 3))
+        nr, nc = img.shape[-2] // s, img.shape[-1] // s
+        img = img.reshape(img.shape[:-2] + (nr, s, nc, s)).mean(axis=(-3, -1))
     return img
 
 
 def render_each(system, scene, shape=None, *, mode="intensity", window=None, oversample=1, terms=10,
-                footprint=1.25, margin=8.0):
+                footprint=1.25, margin=8.0, backend="numpy", precision="single", queue=None, fast_math=False):
     """One image per group (particle, tracer or emitter group) of ``scene``, each alone, at once.
 
-    What the float64 numpy path of :func:`render` with ``groups=[g]`` gives for every group
-    ``g`` in turn, in one call: the optimisers' grids and scans evaluate tens to hundreds of
-    candidate particles on one window, and one render call each spends more on the glare
-    points and the per-emitter set-up than on the fields. Here the glare points of all groups
-    are found in one vectorised call and the set-up is done once; each emitter is then added
-    to its group's image over its own footprint, as in :func:`render`.
+    What :func:`render` with ``groups=[g]`` gives for every group ``g`` in turn, in one call:
+    the optimisers' grids and scans evaluate tens to hundreds of candidate particles on one
+    window, and one render call each spends more on the glare points and the per-emitter set-up
+    than on the fields. On the float64 numpy path (the default) the glare points of all groups
+    are found in one vectorised call and the set-up is done once; each emitter is then added to
+    its group's image over its own footprint, as in :func:`render`. On OpenCL the glare points
+    are found once and each group is one :func:`render` call.
 
     Parameters
     ----------
@@ -510,16 +524,20 @@ def render_each(system, scene, shape=None, *, mode="intensity", window=None, ove
     scene : Tracers, Particles or Emitters
         ``G`` groups: the particles (tracers) of a Particles (Tracers), or the distinct
         ``group`` values of an Emitters, which must be ``0 .. G-1``.
-    shape, window, oversample, terms, footprint, margin
+    shape, window, oversample, terms, footprint, margin, precision, queue, fast_math
         As in :func:`render`.
     mode : str
         One of ``MODES``, as in :func:`render`.
+    backend : {"numpy", "opencl", None}
+        ``"numpy"`` (default): the batched float64 reference. ``"opencl"``, or ``None`` with
+        OpenCL enabled (see :func:`render`): one OpenCL render per group.
 
     Returns
     -------
     ndarray of shape (G, rows, cols)
-        float64 (complex128 for ``mode="field"``); image ``g`` is group ``g``'s alone (zero
-        where no emitter of it reaches the window).
+        float64 on the numpy path (complex128 for ``mode="field"``), :func:`render`'s dtype on
+        OpenCL; image ``g`` is group ``g``'s alone (zero where no emitter of it reaches the
+        window).
 
     Raises
     ------
@@ -538,27 +556,19 @@ def render_each(system, scene, shape=None, *, mode="intensity", window=None, ove
     >>> each.shape, bool(np.allclose(each[1], one, rtol=1e-10, atol=0))
     ((2, 96, 96), True)
     """
-    oversample, footprint, margin = _check_args(mode, "double", oversample, footprint, margin, terms)
-    if not hasattr(scene, "emitters"):
-        raise ValueError(f"scene must be Tracers, Particles or Emitters, got {type(scene).__name__}")
-    shape, region = _region(system, shape, window)
-    em = scene.emitters(system)
+    oversample, footprint, margin, shape, region, em = _prepare(
+        system, scene, shape, mode, precision, window, oversample, terms, footprint, margin, backend)
     if hasattr(scene, "group"):
         n_groups = int(em.group.max()) + 1 if len(em) else 0
         if len(em) and (em.group.min() < 0 or np.unique(em.group).size != n_groups):
             raise ValueError("scene.group must hold the integers 0 .. G-1 (each group at least once)")
     else:
         n_groups = len(scene)
-    geo = _Geometry(system, em, shape, region, int(oversample), terms, footprint, margin)
+    if _use_opencl(backend):
+        kw = dict(mode=mode, precision=precision, queue=queue, window=window, oversample=oversample,
+                  terms=terms, footprint=footprint, margin=margin, backend="opencl", fast_math=fast_math)
+        return np.array([render(system, em, shape, groups=[g], **kw) for g in range(n_groups)])
+    geo = _Geometry(system, em, shape, region, oversample, terms, footprint, margin)
     with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
         img = _render_numpy(geo, mode, em.group[geo.index], n_groups)
-    if mode == "field":
-        img = _apply_field_phase(img, geo)
-    if not np.isfinite(img).all():
-        raise ValueError("amplitude: the rendered values overflow (|amplitude| too large for the field scale)")
-    if mode == "field":
-        return img
-    s = int(oversample)
-    if s > 1:
-        img = img.reshape(n_groups, region[2], s, region[3], s).mean(axis=(2, 4))
-    return img
+    return _checked_image(img, geo, mode, oversample)

@@ -281,3 +281,15 @@ def test_render_each_emitter_groups():
     with pytest.raises(ValueError, match="group"):
         ipicl.render_each(system, ipicl.Emitters(em.x, em.y, em.z, em.amplitude, 2 * np.arange(len(em))),
                           (128, 128))
+
+
+def test_render_each_on_opencl_matches_the_numpy_batch(queue):
+    system = presets.bubble_tank()
+    scene = ipicl.Particles([-2e-4, 1e-4, 3e-4], [0.0, 5e-5, -1e-4], [3e-3, 4e-3, 5e-3], [60e-6, 120e-6, 200e-6])
+    ref = ipicl.render_each(system, scene, (140, 160))
+    img = ipicl.render_each(system, scene, (140, 160), backend="opencl", precision="double", queue=queue)
+    assert img.shape == ref.shape == (3, 140, 160)
+    for a, b in zip(img, ref):
+        assert rel_l2(a, b) <= RENDER_RTOL["double"]
+    with pytest.raises(ValueError, match="backend"):
+        ipicl.render_each(system, scene, (140, 160), backend="cuda")
