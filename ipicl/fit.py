@@ -335,6 +335,7 @@ class _Problem:
         if self.obs.max() == self.obs.min():
             raise ValueError("the image is constant inside the box: nothing to fit")
         self.obs_spec = mismatch.spectrum(self.obs, st.pad)
+        self.snip = mismatch.ObservedSnippet(self.obs)
         target = self.obs ** 2 if st.observable == "modulus" else self.obs
         # centred targets of the closed-form fits (coupling, shares): intensity-like and modulus-like images
         self._power_target = (target - target.mean()).ravel()
@@ -351,7 +352,7 @@ class _Problem:
         fringe-free and own-fringe images.
         """
         self.evals += 1
-        raw = render(self.system, Particles(*p), self.shape, mode=self._raw_mode(mode), **self._render_kw())
+        raw = render(self.system, Particles._built(p), self.shape, mode=self._raw_mode(mode), **self._render_kw())
         return self._finish(p, mode, raw, beta)
 
     def _render_kw(self):
@@ -363,7 +364,7 @@ class _Problem:
         """``[self._render(p, mode) for p in ps]`` (``ps`` of shape (B, 4)) as an array
         (B, M, N), the particles rendered in one :func:`ipicl.render_each` call."""
         self.evals += len(ps)
-        raw = render_each(self.system, Particles(*ps.T), self.shape, mode=self._raw_mode(mode),
+        raw = render_each(self.system, Particles._built(ps), self.shape, mode=self._raw_mode(mode),
                           **self._render_kw())
         return np.array([self._finish(p, mode, r) for p, r in zip(ps, raw)])
 
@@ -422,7 +423,13 @@ class _Problem:
         scale = np.sqrt(np.diag(gram))
         scale[scale == 0] = 1.0
         rhs = cols @ target / scale
-        return np.linalg.lstsq(gram / np.outer(scale, scale), rhs, rcond=1e-12)[0] / scale
+        gram /= np.outer(scale, scale)
+        # unit diagonal: a determinant above 1e-8 bounds the smallest eigenvalue above
+        # 1e-8 / K^(K-1), far above what rcond=1e-12 would cut, and a direct solve costs a tenth
+        # of the SVD (once per evaluation of the fit)
+        if np.linalg.det(gram) > 1e-8:
+            return np.linalg.solve(gram, rhs) / scale
+        return np.linalg.lstsq(gram, rhs, rcond=1e-12)[0] / scale
 
     def _share(self, own, background, target, power):
         """Scale of the particle's image against the background's that fits the snippet best.
@@ -497,11 +504,18 @@ class _Problem:
 
     def p_residual(self, p):
         """Least-squares residual of the image with interference (``mismatch.residual_mismatch``)."""
-        return mismatch.residual_mismatch(self._render(p, "intensity"), self.obs)
+        return float(self._residual(self._render(p, "intensity")[None])[0])
+
+    def _residual(self, imgs):
+        """``mismatch.residual_mismatch`` of rendered images (K, M, N) against the snippet: (K,)."""
+        out = mismatch._residual(imgs, self.snip)
+        if not np.all(np.isfinite(out)):
+            raise ValueError("the rendered image is not finite (NaN or inf pixels)")
+        return out
 
     def p_residual_many(self, ps):
         """:meth:`p_residual` of each of ``ps`` (B, 4): ndarray (B,)."""
-        return self._each(ps, "intensity", lambda imgs: mismatch.residual_mismatch(imgs, self.obs))
+        return self._each(ps, "intensity", self._residual)
 
     def p_dia_many(self, ps):
         """:meth:`p_dia` of each of ``ps`` (B, 4): ndarray (B,)."""

@@ -116,16 +116,25 @@ def fit_gain_offset(sim, obs):
     -------
     a, b : ndarray of shape (K,)
     """
-    s = sim.reshape(sim.shape[0], -1)
     o = obs.ravel()
-    sm = s.mean(axis=1)
     om = o.mean()
+    a, sm, _ = _gain(sim.reshape(sim.shape[0], -1), o - om)
+    return a, om - a * sm
+
+
+def _gain(s, o_free):
+    """Gain of each row of ``s`` (K, P) against the mean-free observation ``o_free`` (P,):
+    (a (K,), the rows' means (K,), the mean-free rows (K, P)).
+
+    The sums are BLAS dot products of mean-free data: as exact as the elementwise means and far
+    fewer passes over the snippet (an optimiser evaluates tens of thousands).
+    """
+    sm = s.mean(axis=1)
     free = s - sm[:, None]
-    var = (free * free).mean(axis=1)
-    cov = (free * (o - om)[None]).mean(axis=1)
+    var = np.einsum("ij,ij->i", free, free)
+    cov = free @ o_free
     a = np.where(var > 0, np.maximum(cov, 0) / np.where(var > 0, var, 1), 0.0)
-    b = om - a * sm
-    return a, b
+    return a, sm, free
 
 
 def position_mismatch(sim, obs):
@@ -189,19 +198,33 @@ def residual_mismatch(sim, obs):
     sim, single = _as_batch(sim, obs.shape)
     if not np.all(np.isfinite(sim)):
         raise ValueError("sim must be finite (no NaN or inf pixels)")
-    a, b = fit_gain_offset(sim, obs)
-    free = obs - obs.mean()
-    total = float((free * free).sum())
-    if total == 0:
-        out = np.ones(sim.shape[0])
-    else:
-        # r = obs - a sim - b, squared, in one buffer
-        r = a[:, None, None] * sim
-        np.subtract(obs[None], r, out=r)
-        r -= b[:, None, None]
-        r *= r
-        out = r.sum(axis=(1, 2)) / total
+    out = _residual(sim, ObservedSnippet(obs))
     return float(out[0]) if single else out
+
+
+class ObservedSnippet:
+    """An observed snippet (M, N) with what :func:`residual_mismatch` needs of it, computed once.
+
+    Objective functions evaluate one snippet tens of thousands of times: its checks, mean and
+    total sum of squares are not repeated per evaluation.
+    """
+
+    def __init__(self, obs):
+        self.obs = _check_obs(obs)
+        self.free = (self.obs - self.obs.mean()).ravel()
+        # summed as _residual sums: a model that explains nothing gives exactly 1
+        self.total = float(np.einsum("i,i->", self.free, self.free))
+
+
+def _residual(sim, snip):
+    """:func:`residual_mismatch` of finite ``sim`` (K, M, N) against a prepared snippet: (K,)."""
+    if snip.total == 0:
+        return np.ones(sim.shape[0])
+    a, _, r = _gain(sim.reshape(sim.shape[0], -1), snip.free)
+    # obs - (a sim + b) = obs_free - a sim_free, in the mean-free rows' buffer
+    r *= -a[:, None]
+    r += snip.free
+    return np.einsum("ij,ij->i", r, r) / snip.total
 
 
 def spectrum(img, pad=2):

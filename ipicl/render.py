@@ -186,14 +186,11 @@ def _table(c, q, u0, du, j0, n):
 def _footprint_weight(cols, b, cc, rad_c):
     """1 inside the footprint ellipse, falling linearly in rho^2 to 0 at its edge.
 
-    ``b`` is the rows' part of rho^2, a column (rows, 1).
+    ``b`` is the rows' part of rho^2 divided by the taper width, a column (rows, 1).
     """
-    w = ((cols[None, :] - cc) / rad_c) ** 2 + b
-    # in place: a pass over the footprint each, no temporaries (rho2 is never NaN, so this is clip)
-    np.subtract(1.0, w, out=w)
-    w /= _TAPER
-    np.minimum(w, 1.0, out=w)
-    return np.maximum(w, 0.0, out=w)
+    # the columns' part is 1-D: one subtraction and one clip pass over the footprint
+    w = np.subtract(((1.0 - ((cols - cc) / rad_c) ** 2) / _TAPER)[None, :], b)
+    return np.clip(w, 0.0, 1.0, out=w)
 
 
 def _render_numpy(geo, mode, groups=None, n_groups=1):
@@ -217,7 +214,7 @@ def _render_numpy(geo, mode, groups=None, n_groups=1):
         if key != rows_key:
             rows_key = key
             Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
-            b = (((np.arange(r_lo, r_hi, dtype=np.float64) - geo.rc[e]) / geo.rad_r[e]) ** 2)[:, None]
+            b = (((np.arange(r_lo, r_hi, dtype=np.float64) - geo.rc[e]) / geo.rad_r[e]) ** 2 / _TAPER)[:, None]
         f = Y.T @ X
         f *= _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), b, geo.cc[e], geo.rad_c[e])
         view = (acc if groups is None else acc[groups[e]])[r_lo:r_hi, c_lo:c_hi]

@@ -193,6 +193,16 @@ class Particles:
         if (self.d <= 0).any():
             raise ValueError("d must be > 0 (particle diameter in metres)")
 
+    @classmethod
+    def _built(cls, params):
+        """Particles of the rows (x, y, z, d) of a float64 array (N, 4) the package has just made
+        and bounded (an optimiser's candidates): finite with d > 0 by construction, not checked."""
+        params = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+        out = object.__new__(cls)
+        for k, name in enumerate(("x", "y", "z", "d")):
+            object.__setattr__(out, name, np.ascontiguousarray(params[:, k]))
+        return out
+
     def __len__(self):
         return self.x.size
 
