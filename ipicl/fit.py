@@ -93,7 +93,9 @@ class FitSettings:
     branch_dchi2 : float
         The walk goes on past ``branches``, up to 3 more per side, while the outermost branch's
         chi-square is within this of the best branch's (0: only while it is the best). Branches
-        that close carry likelihood weight (``exp(-dchi2 / 2)``) into the uncertainty of d and z.
+        that close carry likelihood weight (``exp(-dchi2 / 2)``) into the uncertainty of d and z:
+        the default 4 raised the share of table-1 d errors within 2 sigma from 0.70 to 0.82 for
+        13 % more time (bench/results/tradeoff.md).
     estimate : {"mean", "map"}
         Residual polish: report the likelihood-weighted mean over the fitted branches, or the best
         branch.
@@ -140,7 +142,7 @@ class FitSettings:
     polish_functional: str = "residual"
     lattice: bool = True
     branches: int = 1
-    branch_dchi2: float = 0.0
+    branch_dchi2: float = 4.0
     estimate: str = "map"
     ensemble: int = 0
     pad: int = 2
