@@ -117,7 +117,7 @@ def write_table(rows, args, elapsed, path):
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"- command: `{_host.command('table1.py', sys.argv[1:])}`",
-        f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} worker "
+        f"- host: {platform.machine()}, {_host.cpu_name()}, {os.cpu_count()} cores, {args.workers} worker "
         f"process(es), one thread each; forward model: numpy float64 reference path",
         f"- {args.n} particles, x, y in [-1, 1] mm, z in [1, 8] mm, d in [20, 300] um; noise: normalised "
         f"image + N(0.1, variance {args.noise_var}), clipped to [0, 1]; total wall time {elapsed / 60:.1f} min",

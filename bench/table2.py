@@ -141,7 +141,7 @@ def main():
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         # quoted: the recorded command must re-run as is, JSON settings included
         f"- command: `{_host.command('table2.py', sys.argv[1:])}`",
-        f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
+        f"- host: {platform.machine()}, {_host.cpu_name()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
         f"total {elapsed / 60:.1f} min",
         f"- {args.frames} frames x {args.particles} particles, {shape[1]} x {shape[0]} px, source density "
         f"{np.mean([f['density'] for f in frames]):.2f} (mean), noise variance {args.noise_var}, "
