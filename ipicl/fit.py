@@ -85,6 +85,11 @@ class FitSettings:
     polish_functional : {"residual", "ssim"}
         Stage-3 functional: least-squares residual (likelihood; default) or ``P_pos`` of the
         interference image plus ``P_dia``.
+    polish_local : {"lm", "nlopt"}
+        Local searches of the residual polish: Levenberg-Marquardt on the residual image
+        (batched forward-difference Jacobians; default), or ``local_algorithm`` on the residual
+        (1.2-1.35x slower in a side-by-side run of 20 table-1 particles and two frames, the same
+        accuracy).
     lattice : bool
         Residual polish: start from the best point of a (z, d) lattice scan over the whole z
         interval (branches of the fringe phase), not only from stage 1's z.
@@ -140,6 +145,7 @@ class FitSettings:
     polish_scan_um: float = 1.5
     polish_evals: int = 80
     polish_functional: str = "residual"
+    polish_local: str = "lm"
     lattice: bool = True
     branches: int = 1
     branch_dchi2: float = 4.0
@@ -171,6 +177,8 @@ class FitSettings:
             raise ValueError(f"box_reference must be 'particle' or 'brightest', got {self.box_reference!r}")
         if self.polish_functional not in ("residual", "ssim"):
             raise ValueError(f"polish_functional must be 'residual' or 'ssim', got {self.polish_functional!r}")
+        if self.polish_local not in ("nlopt", "lm"):
+            raise ValueError(f"polish_local must be 'nlopt' or 'lm', got {self.polish_local!r}")
         if self.estimate not in ("mean", "map"):
             raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
         if not (np.isfinite(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
@@ -515,6 +523,19 @@ class _Problem:
             raise ValueError("the rendered image is not finite (NaN or inf pixels)")
         return out
 
+    def residual_rows(self, ps):
+        """Residual images ``obs - (a sim + b)`` of ``ps`` (B, 4), each as a row (B, M N), scaled
+        so that a row's sum of squares is :meth:`p_residual`."""
+        scale = 1.0 / np.sqrt(self.snip.total)
+
+        def rows(imgs):
+            r = mismatch._residual_rows(imgs, self.snip)
+            if not np.all(np.isfinite(r)):
+                raise ValueError("the rendered image is not finite (NaN or inf pixels)")
+            return r * scale
+
+        return self._each(ps, "intensity", rows)
+
     def p_residual_many(self, ps):
         """:meth:`p_residual` of each of ``ps`` (B, 4): ndarray (B,)."""
         return self._each(ps, "intensity", self._residual)
@@ -582,6 +603,66 @@ def _minimise(fun, x0, lower, upper, algorithm, maxeval, xtol, global_search=Fal
     except (nlopt.RoundoffLimited, nlopt.ForcedStop):
         pass
     return best["x"], best["f"]
+
+
+def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
+    """Bounded Levenberg-Marquardt on the residual image of ``prob``: (p, f), f = ``p_residual``.
+
+    The residual is a sum of squares over the snippet's pixels, so Gauss-Newton steps converge in
+    a few iterations from a start in the minimum's basin; each iteration's forward-difference
+    Jacobian is one batched render of 4 candidates (:meth:`_Problem.residual_rows`), which costs
+    about two single renders. Parameters are scaled to [0, 1] on the bounds; a parameter on a
+    bound whose gradient points outward is held there (projected steps).
+    """
+    lower = np.asarray(lower, float)
+    upper = np.asarray(upper, float)
+    span = np.where(upper > lower, upper - lower, 1.0)
+
+    def rows(s):
+        return prob.residual_rows(lower + span * np.atleast_2d(s))
+
+    s = np.clip((np.asarray(p0, float) - lower) / span, 0, 1)
+    r = rows(s)[0]
+    f = float(r @ r)
+    used = 1
+    lam = 1e-3
+    while used + 5 <= maxeval:
+        h = np.where(s + _LM_STEP <= 1, _LM_STEP, -_LM_STEP)
+        jac = ((rows(s + np.diag(h)) - r) / h[:, None]).T
+        used += 4
+        a = jac.T @ jac
+        g = jac.T @ r
+        free = ~(((s <= 0) & (g > 0)) | ((s >= 1) & (g < 0)))
+        if not free.any():
+            break
+        af, gf = a[np.ix_(free, free)], g[free]
+        damp = np.diag(np.diag(af)) + 1e-12 * max(float(np.trace(af)), 1e-300) * np.eye(gf.size)
+        moved = None
+        while used < maxeval and lam < 1e8:
+            step = np.zeros_like(s)
+            try:
+                step[free] = np.linalg.solve(af + lam * damp, -gf)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            trial = np.clip(s + step, 0, 1)
+            r_t = rows(trial)[0]
+            used += 1
+            f_t = float(r_t @ r_t)
+            if f_t < f:
+                moved = float(np.max(np.abs(trial - s)))
+                gain = (f - f_t) / max(f, 1e-300)
+                s, r, f = trial, r_t, f_t
+                lam = max(lam / 10, 1e-9)
+                break
+            lam *= 10
+        if moved is None or moved < xtol or gain < 1e-10:
+            break
+    return lower + span * s, f
+
+
+#: Forward-difference step of :func:`_levenberg_marquardt`, in units of each parameter's interval.
+_LM_STEP = 1e-4
 
 
 def _grid_minima(vals, k):
@@ -932,6 +1013,8 @@ def _polish_residual(prob, st, p2, alternatives=()):
         lo, hi = lo_all.copy(), hi_all.copy()
         lo[3] = max(lo_all[3], p0[3] - w)
         hi[3] = min(hi_all[3], p0[3] + w)
+        if st.polish_local == "lm":
+            return _levenberg_marquardt(prob, np.clip(p0, lo, hi), lo, hi, budget, st.xtol)
         return _minimise(fun, np.clip(p0, lo, hi), lo, hi, st.local_algorithm, budget, st.xtol)
 
     start = lattice(scan(p2)) if st.lattice else scan(p2)

@@ -220,11 +220,17 @@ def _residual(sim, snip):
     """:func:`residual_mismatch` of finite ``sim`` (K, M, N) against a prepared snippet: (K,)."""
     if snip.total == 0:
         return np.ones(sim.shape[0])
+    r = _residual_rows(sim, snip)
+    return np.einsum("ij,ij->i", r, r) / snip.total
+
+
+def _residual_rows(sim, snip):
+    """``obs - (a sim + b)`` of each of ``sim`` (K, M, N), gain and offset fitted: (K, M N)."""
     a, _, r = _gain(sim.reshape(sim.shape[0], -1), snip.free)
     # obs - (a sim + b) = obs_free - a sim_free, in the mean-free rows' buffer
     r *= -a[:, None]
     r += snip.free
-    return np.einsum("ij,ij->i", r, r) / snip.total
+    return r
 
 
 def spectrum(img, pad=2):
