@@ -72,6 +72,7 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(branches=1.5), "branches"),
     (dict(branch_dchi2=-1.0), "branch_dchi2"),
     (dict(branch_dchi2=float("nan")), "branch_dchi2"),
+    (dict(polish_local="newton"), "polish_local"),
 ])
 def test_bad_inputs(kwargs, match):
     system = presets.bubble_tank()
@@ -159,9 +160,9 @@ def test_significance_of_a_chi_square_gain():
     assert significance(1.0, 0.0, 100) == np.inf
 
 
-def table1_draw(k):
-    """Draw ``k`` of bench/table1.py (seed 20260 + k) at the paper's noise: (system, particle,
-    image, +-1 px box), made as its ``make_case`` makes it."""
+def table1_draw(k, noise_var=0.1):
+    """Draw ``k`` of bench/table1.py (seed 20260 + k) at the paper's noise (or ``noise_var``):
+    (system, particle, image, +-1 px box), made as its ``make_case`` makes it."""
     system = presets.bubble_tank()
     rng = np.random.default_rng(20260 + k)
     p = synth.random_particles(rng, 1)
@@ -171,7 +172,7 @@ def table1_draw(k):
     r0, c0, n = int(row[0] - win), int(col[0] - win), int(2 * win) + 1
     img = np.zeros(system.sensor_shape)
     img[r0:r0 + n, c0:c0 + n] = ipicl.render(system, p, system.sensor_shape, window=(r0, c0, n, n), backend="numpy")
-    obs = synth.add_noise(img, rng, var=0.1)
+    obs = synth.add_noise(img, rng, var=noise_var)
     err = rng.uniform(-1, 1, 3)
     return system, p, obs, ipicl.Box(float(col[0]) + err[0], float(row[0]) + err[1], d_px + err[2])
 
@@ -208,3 +209,55 @@ def test_branches_within_dchi2_widen_the_d_uncertainty_to_cover_a_wrong_branch()
     assert walked.d == near.d and walked.evaluations > near.evaluations
     assert d_err > 2 * near.uncertainty["d"]
     assert d_err <= 2 * walked.uncertainty["d"]
+
+
+def _noisy_problem(k=5, noise_var=0.01):
+    """Table 1's draw ``k`` at a tenth of the paper's noise and its fit problem: (problem, truth (4,))."""
+    from ipicl.fit import FitSettings, _Problem
+
+    system, p, obs, box = table1_draw(k, noise_var)
+    return _Problem(obs, system, box, 1.0, FitSettings()), np.r_[p.x, p.y, p.z, p.d]
+
+
+def test_residual_rows_square_to_the_residual():
+    prob, truth = _noisy_problem()
+    ps = truth + np.outer(np.linspace(-1, 1, 5), [2e-6, -1e-6, 20e-6, 0.1e-6])
+    rows = prob.residual_rows(ps)
+    assert rows.shape == (5, prob.obs.size)
+    one = np.array([prob.p_residual(q) for q in ps])
+    assert np.allclose((rows ** 2).sum(axis=1), one, rtol=1e-10, atol=0)
+
+
+def test_levenberg_marquardt_reaches_the_bobyqa_minimum_within_bounds_and_budget():
+    from ipicl.fit import _levenberg_marquardt, _minimise
+
+    prob, truth = _noisy_problem()
+    per = 0.36e-6
+    lo = np.array([prob.lower[0], prob.lower[1], prob.lower[2], truth[3] - per / 3])
+    hi = np.array([prob.upper[0], prob.upper[1], prob.upper[2], truth[3] + per / 3])
+    start = np.clip(truth + np.array([3e-6, -3e-6, 40e-6, 0.05e-6]), lo, hi)
+    before = prob.evals
+    p_lm, f_lm = _levenberg_marquardt(prob, start, lo, hi, 80, 1e-4)
+    assert prob.evals - before <= 80
+    assert np.all(p_lm >= lo) and np.all(p_lm <= hi)
+    assert f_lm == pytest.approx(prob.p_residual(p_lm), rel=1e-10)
+    p_bq, f_bq = _minimise(prob.p_residual, start, lo, hi, "bobyqa", 400, 1e-6)
+    # the same minimum: no worse in residual, within a small fraction of a pixel and a fringe period
+    assert f_lm <= f_bq * (1 + 1e-6)
+    px = prob.system.object_pixel_size
+    assert abs(p_lm[0] - p_bq[0]) < 0.05 * px and abs(p_lm[1] - p_bq[1]) < 0.05 * px
+    assert abs(p_lm[3] - p_bq[3]) < 0.02 * per
+
+
+def test_levenberg_marquardt_holds_a_parameter_on_the_bound_its_minimum_lies_beyond():
+    from ipicl.fit import _levenberg_marquardt
+
+    prob, truth = _noisy_problem()
+    lo = prob.lower.copy()
+    hi = prob.upper.copy()
+    # an x interval that ends 2 um short of the true centre: x must end on that bound
+    hi[0] = truth[0] - 2e-6
+    lo[3], hi[3] = truth[3] - 0.1e-6, truth[3] + 0.1e-6
+    p, f = _levenberg_marquardt(prob, np.clip(truth, lo, hi), lo, hi, 80, 1e-4)
+    assert p[0] == pytest.approx(hi[0], abs=1e-3 * (hi[0] - lo[0]))
+    assert np.all(p >= lo) and np.all(p <= hi) and np.isfinite(f)
