@@ -24,13 +24,14 @@ import table1  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 SETTINGS = [
-    ("default (residual polish, best branch, 1 neighbour per side)", {}),
+    ("default (residual polish by Levenberg-Marquardt, best branch, neighbours within dchi2 4)", {}),
+    ("BOBYQA residual polish (polish_local=nlopt, before 2026-12-16)", dict(polish_local="nlopt")),
     ("no polish (paper stages)", dict(polish=False, ensemble=0)),
     ("no phase-free candidates", dict(phase_free=False)),
     ("SSIM polish + 1 restart (previous default)", dict(polish_functional="ssim", ensemble=1)),
     ("posterior mean over branches", dict(estimate="mean")),
     ("2 neighbour branches per side", dict(branches=2)),
-    ("branches walked while within dchi2 4 of the best", dict(branch_dchi2=4.0)),
+    ("1 neighbour branch per side only (branch_dchi2=0, before 2026-12-16)", dict(branch_dchi2=0.0)),
     ("no neighbour branches", dict(branches=0)),
     ("polish budget 40", dict(polish_evals=40)),
     ("grid 30", dict(grid_steps=30)),
@@ -38,9 +39,9 @@ SETTINGS = [
     ("DIRECT-L 60", dict(global_search="direct", direct_evals=60)),
     ("DIRECT-L 150", dict(global_search="direct", direct_evals=150)),
     ("paper grid 50, no refinement", dict(grid_steps=50, grid_candidates=1)),
-    ("SBPLX", dict(local_algorithm="sbplx")),
-    ("COBYLA", dict(local_algorithm="cobyla")),
-    ("Nelder-Mead", dict(local_algorithm="neldermead")),
+    ("SBPLX in every local search", dict(local_algorithm="sbplx", polish_local="nlopt")),
+    ("COBYLA in every local search", dict(local_algorithm="cobyla", polish_local="nlopt")),
+    ("Nelder-Mead in every local search", dict(local_algorithm="neldermead", polish_local="nlopt")),
     ("xtol 1e-3", dict(xtol=1e-3)),
     ("pad 1", dict(pad=1)),
     ("pad 4", dict(pad=4)),
@@ -76,7 +77,7 @@ def main():
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"- command: `{_host.command('tradeoff.py', sys.argv[1:])}`",
-        f"- host: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread",
+        f"- host: {platform.machine()}, {_host.cpu_name()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread",
         f"- table 1 protocol, {args.n} bubbles, +-1 px boxes, noise variance {args.noise_var}; same particles and boxes for every row",
         "",
         "| setting | s / particle | median d err (um) | median z err (um) | median x err (um) | d outliers | "
