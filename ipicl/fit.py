@@ -87,9 +87,10 @@ class FitSettings:
         interference image plus ``P_dia``.
     polish_local : {"lm", "nlopt"}
         Local searches of the residual polish: Levenberg-Marquardt on the residual image
-        (batched forward-difference Jacobians; default), or ``local_algorithm`` on the residual
-        (1.2-1.35x slower in a side-by-side run of 20 table-1 particles and two frames, the same
-        accuracy).
+        (batched forward-difference Jacobians; default), or ``local_algorithm`` on the residual.
+        Side by side (bench/results/table1.md, table1_bobyqa_polish.md, tradeoff.md) "nlopt" is
+        1.26-1.32x slower with the same table-1 accuracy; on dense frames with +-5 px boxes it
+        had fewer outliers (9 against 11 of 80, table2_low_noise_bobyqa_polish.md).
     lattice : bool
         Residual polish: start from the best point of a (z, d) lattice scan over the whole z
         interval (branches of the fringe phase), not only from stage 1's z.
@@ -100,7 +101,7 @@ class FitSettings:
         chi-square is within this of the best branch's (0: only while it is the best). Branches
         that close carry likelihood weight (``exp(-dchi2 / 2)``) into the uncertainty of d and z:
         the default 4 raised the share of table-1 d errors within 2 sigma from 0.70 to 0.82 for
-        13 % more time (bench/results/tradeoff.md).
+        12 % more time (bench/results/tradeoff.md).
     estimate : {"mean", "map"}
         Residual polish: report the likelihood-weighted mean over the fitted branches, or the best
         branch.
@@ -516,25 +517,26 @@ class _Problem:
         """Least-squares residual of the image with interference (``mismatch.residual_mismatch``)."""
         return float(self._residual(self._render(p, "intensity")[None])[0])
 
+    @staticmethod
+    def _finite(values):
+        """``values`` computed from rendered images, which a non-finite pixel makes non-finite."""
+        if not np.all(np.isfinite(values)):
+            raise ValueError("the rendered image is not finite (NaN or inf pixels)")
+        return values
+
     def _residual(self, imgs):
         """``mismatch.residual_mismatch`` of rendered images (K, M, N) against the snippet: (K,)."""
-        out = mismatch._residual(imgs, self.snip)
-        if not np.all(np.isfinite(out)):
-            raise ValueError("the rendered image is not finite (NaN or inf pixels)")
-        return out
+        return self._finite(mismatch._residual(imgs, self.snip))
+
+    def _rows(self, imgs):
+        """Residual images of rendered images (K, M, N) as rows (K, M N), scaled so that a row's
+        sum of squares is its ``residual_mismatch``."""
+        return self._finite(mismatch._residual_rows(imgs, self.snip)) * (1.0 / np.sqrt(self.snip.total))
 
     def residual_rows(self, ps):
         """Residual images ``obs - (a sim + b)`` of ``ps`` (B, 4), each as a row (B, M N), scaled
         so that a row's sum of squares is :meth:`p_residual`."""
-        scale = 1.0 / np.sqrt(self.snip.total)
-
-        def rows(imgs):
-            r = mismatch._residual_rows(imgs, self.snip)
-            if not np.all(np.isfinite(r)):
-                raise ValueError("the rendered image is not finite (NaN or inf pixels)")
-            return r * scale
-
-        return self._each(ps, "intensity", rows)
+        return self._each(ps, "intensity", self._rows)
 
     def p_residual_many(self, ps):
         """:meth:`p_residual` of each of ``ps`` (B, 4): ndarray (B,)."""
@@ -637,7 +639,7 @@ def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
             break
         af, gf = a[np.ix_(free, free)], g[free]
         damp = np.diag(np.diag(af)) + 1e-12 * max(float(np.trace(af)), 1e-300) * np.eye(gf.size)
-        moved = None
+        moved = gain = 0.0
         while used < maxeval and lam < 1e8:
             step = np.zeros_like(s)
             try:
@@ -656,7 +658,8 @@ def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
                 lam = max(lam / 10, 1e-9)
                 break
             lam *= 10
-        if moved is None or moved < xtol or gain < 1e-10:
+        # no accepted step, a step below the tolerance, or no relative gain left: converged
+        if moved < xtol or gain < 1e-10:
             break
     return lower + span * s, f
 

@@ -203,10 +203,30 @@ def residual_mismatch(sim, obs):
 
 
 class ObservedSnippet:
-    """An observed snippet (M, N) with what :func:`residual_mismatch` needs of it, computed once.
+    """An observed snippet with what :func:`residual_mismatch` needs of it, computed once.
 
     Objective functions evaluate one snippet tens of thousands of times: its checks, mean and
     total sum of squares are not repeated per evaluation.
+
+    Parameters
+    ----------
+    obs : ndarray of shape (M, N)
+        Observed snippet (image units), finite, at least 7 x 7 pixels.
+
+    Attributes
+    ----------
+    obs : ndarray of shape (M, N), float64
+    free : ndarray of shape (M N,)
+        The snippet minus its mean, flattened.
+    total : float
+        Sum of squares of ``free``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> snip = ObservedSnippet(np.arange(64.0).reshape(8, 8))
+    >>> float(snip.total) == float(((np.arange(64.0) - 31.5) ** 2).sum())
+    True
     """
 
     def __init__(self, obs):
