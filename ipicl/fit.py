@@ -70,6 +70,10 @@ class FitSettings:
         Residual polish: add the basins of the phase-free likelihood
         (``mismatch.phase_free_mismatch``) to the global search's candidates. Table 1: d outliers
         7 -> 1 of 200 (+-1 px boxes), for about 0.4 s more per particle.
+    valley_scan : bool
+        Residual polish: also screen the basins of the residual sampled over the diameter grid
+        with x following the PI's disc (``_valley_diameters``): the global search's ``P_dia``
+        can be flat over the whole range for a small PI with few, aliased fringes.
     local_algorithm : str
         nlopt local optimiser: one of ``LOCAL_ALGORITHMS``.
     xtol : float
@@ -138,6 +142,7 @@ class FitSettings:
     grid_candidates: int = 2
     direct_evals: int = 100
     phase_free: bool = True
+    valley_scan: bool = True
     local_algorithm: str = "bobyqa"
     xtol: float = 1e-4
     stage1_evals: int = 80
@@ -837,6 +842,56 @@ def _starts_for(prob, p, diameters):
     return [np.r_[p[0] + _bright_shift(prob, d) - _bright_shift(prob, p[3]), p[1:3], d] for d in diameters]
 
 
+def _centroid_shifts(prob, ds, p):
+    """x offsets (m) from the glare points' power centroid to the particle centre, for the
+    diameters ``ds`` (K,) of a particle at p (x, y, z, d): (K,).
+
+    The fringe-free image, which the position stage fits, puts the PI's disc at that
+    centroid (glare point ``w`` images at ``x_p - w d / 2``), so a start at another diameter
+    keeps the disc where it was only if x moves by the change of this offset.
+    """
+    from .scattering import emitter_table
+
+    ds = np.atleast_1d(np.asarray(ds, dtype=np.float64))
+    theta = float(prob.system.scattering_angle_at(p[0], p[2]))
+    w, amp, valid = emitter_table(prob.system, ds, np.full(ds.size, theta))
+    power = np.where(valid, np.abs(amp) ** 2, 0.0)
+    total = power.sum(axis=1)
+    return 0.5 * ds * np.divide((power * w).sum(axis=1), total, out=np.zeros_like(total), where=total > 0)
+
+
+def _valley_diameters(prob, st, p, known):
+    """Diameters of the best basins of the residual along the valley of a fixed disc, at p.
+
+    ``P_dia`` can be flat over the whole diameter range for a small PI (few, aliased fringes:
+    table 2 at +-5 px, isolated 143 um bubbles sized 212 um), while the residual still tells
+    the fringe frequency. So the residual is sampled on the global search's diameter grid,
+    x following the disc (:func:`_centroid_shifts`) and, at each grid diameter, the lowest of
+    four fringe phases (quarter periods, one of them near the residual's branch minimum).
+    Returns up to ``grid_candidates`` basins' (x, d), best first, without those within one grid
+    step of ``known`` diameters.
+    """
+    lo, hi = prob.lower[3], prob.upper[3]
+    ds = np.linspace(lo, hi, st.grid_steps)
+    per = _fringe_period(prob.system, p[3])
+    if not per or ds.size < 2:
+        return []
+    trial = (ds[:, None] + (per / 4) * np.arange(4)[None, :]).ravel()
+    trial = np.minimum(trial, hi)
+    xs = np.clip(p[0] + _centroid_shifts(prob, trial, p) - _centroid_shifts(prob, [p[3]], p)[0],
+                 prob.lower[0], prob.upper[0])
+    pts = np.column_stack([xs, np.full(trial.size, p[1]), np.full(trial.size, p[2]), trial])
+    vals = prob.p_residual_many(pts).reshape(ds.size, 4)
+    best = vals.argmin(axis=1)
+    step = ds[1] - ds[0]
+    out = []
+    for i in _grid_minima(vals.min(axis=1), st.grid_candidates + len(known)):
+        k = 4 * i + best[i]
+        if all(abs(trial[k] - d) > step for d in known):
+            out.append((float(xs[k]), float(trial[k])))
+    return out[:st.grid_candidates]
+
+
 def _fringe_period(system, d):
     """Change of d (m) that turns the fringe phase by one period (relative glare-point phase).
 
@@ -1170,6 +1225,9 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
             p2 = np.r_[p1[:3], ds[0]]
             others = _starts_for(prob, p2, [d for d in ds[1:] if abs(d - ds[0]) > 1e-6])
+            if st.valley_scan:
+                # from stage 1's own diameter, which its x goes with
+                others += [np.r_[x, p1[1:3], d] for x, d in _valley_diameters(prob, st, p1, ds)]
             # the phase-free likelihood's basins, each with its own place (box start: the shifts
             # cover the box's uncertainty)
             if st.phase_free:
