@@ -669,6 +669,10 @@ def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
     return lower + span * s, f
 
 
+#: Most branches the residual polish walks on past ``branches + 3`` per side while each is the
+#: best so far (60 bubble-preset periods: 21 um of d).
+_BRANCH_DESCENT = 60
+
 #: Forward-difference step of :func:`_levenberg_marquardt`, in units of each parameter's interval.
 _LM_STEP = 1e-4
 
@@ -1099,12 +1103,18 @@ def _polish_residual(prob, st, p2, alternatives=()):
         budget = max(10, st.polish_evals // 2)
         for sgn in (-1.0, 1.0):
             prev, step = best_p, np.array([0, 0, 0, sgn * period])
-            for k in range(1, st.branches + 4):
+            k, limit = 0, st.branches + 3
+            while k < limit:
+                k += 1
                 guess = prev + step
                 # a branch just beyond the d bound is the bound itself (d at d_min or d_max)
                 if not lo_all[3] - period / 2 < guess[3] < hi_all[3] + period / 2:
                     break
                 p, fp = local(np.clip(guess, lo_all, hi_all), budget)
+                if fp < min(f for _, f in cands) and limit < st.branches + 3 + _BRANCH_DESCENT:
+                    # better than every branch so far: the fringe frequency's minimum lies further
+                    # on (table 2, +-5 px: 29 branches off, each 0.04 % lower), so walk on
+                    limit += 1
                 cands.append((p, fp))
                 # the next branch continues along the valley the last step found (z moves with d)
                 step, prev = p - prev, p

@@ -261,3 +261,55 @@ def test_levenberg_marquardt_holds_a_parameter_on_the_bound_its_minimum_lies_bey
     p, f = _levenberg_marquardt(prob, np.clip(truth, lo, hi), lo, hi, 80, 1e-4)
     assert p[0] == pytest.approx(hi[0], abs=1e-3 * (hi[0] - lo[0]))
     assert np.all(p >= lo) and np.all(p <= hi) and np.isfinite(f)
+
+
+def test_centroid_shift_follows_the_rendered_fringe_free_disc():
+    # independent of the shift's formula: the power centroid of the rendered incoherent image
+    from ipicl.fit import FitSettings, _centroid_shifts, _Problem
+
+    system = presets.bubble_tank()
+    shape = (96, 96)
+    z = 3.0e-3
+    x, y = system.from_pixels(48.0, 48.0, z, shape)
+    cols = np.arange(shape[1])
+    centroid = {}
+    for d in (60e-6, 250e-6):
+        img = ipicl.render(system, ipicl.Particles(x, y, z, d), shape, mode="incoherent_intensity", backend="numpy")
+        centroid[d] = float((img.sum(axis=0) @ cols) / img.sum())
+    box = ipicl.Box(48.0, 48.0, system.d_pi(z) / system.pixel_pitch)
+    prob = _Problem(np.random.default_rng(0).normal(size=shape), system, box, 1.0, FitSettings())
+    s = _centroid_shifts(prob, [60e-6, 250e-6], [x, y, z, 60e-6])
+    predicted = [float(system.to_pixels(x - v, y, z, shape)[0]) for v in s]
+    moved = centroid[250e-6] - centroid[60e-6]
+    assert abs(moved) > 3
+    assert abs((predicted[1] - predicted[0]) - moved) < 0.05 * abs(moved)
+
+
+def test_small_pi_whose_spectrum_is_flat_is_sized_by_the_valley_scan():
+    # a 143 um bubble 1.44 mm from focus (a 21 px PI, few aliased fringes) under noise 0.3 of its
+    # peak, its box 4.4 px too large: P_dia's basins at the box miss by > 50 um and stage 1 puts
+    # x where the wrong diameter's disc would be; table 2's isolated +-5 px outliers were such PIs
+    from ipicl.fit import FitSettings, _global_diameter, _Problem, _valley_diameters
+
+    system = presets.bubble_tank()
+    z, d = 1.437e-3, 143e-6
+    shape = (64, 64)
+    col, row = 31.6, 32.2
+    x, y = system.from_pixels(col, row, z, shape)
+    rng = np.random.default_rng(2)
+    img = ipicl.render(system, ipicl.Particles(x, y, z, d), shape, backend="numpy")
+    img = img / img.max() + rng.normal(0.0, 0.3, shape)
+    e = rng.uniform(-1, 1, 3) * 5
+    box = ipicl.Box(col + e[0], row + e[1], system.d_pi(z) / system.pixel_pitch + 4.4)
+    st = FitSettings()
+    prob = _Problem(img, system, box, 5.0, st)
+    found = _global_diameter(prob, st)
+    assert min(abs(c - d) for c in found) > 20e-6
+    p = np.array([prob.x0, prob.y0, z, found[0]])
+    valley = _valley_diameters(prob, st, p, found)
+    assert min(abs(v - d) for _, v in valley) < 5e-6
+    without = fit_particle(img, system, box, box_uncertainty_px=5.0, valley_scan=False)
+    fit = fit_particle(img, system, box, box_uncertainty_px=5.0)
+    assert abs(without.d - d) > 10e-6
+    assert abs(fit.d - d) < 3e-6
+    assert abs(fit.x - x) < system.object_pixel_size
