@@ -313,3 +313,26 @@ def test_small_pi_whose_spectrum_is_flat_is_sized_by_the_valley_scan():
     assert abs(without.d - d) > 10e-6
     assert abs(fit.d - d) < 3e-6
     assert abs(fit.x - x) < system.object_pixel_size
+
+
+def test_branch_walk_goes_on_while_each_branch_is_the_best(monkeypatch):
+    # a 225 um bubble near focus, the polish started 10 um (28 fringe branches) low with the
+    # lattice off: the residual falls branch by branch towards the true fringe frequency
+    import ipicl.fit as fit_mod
+
+    system = presets.bubble_tank()
+    z, d = 1.017e-3, 225e-6
+    shape = (64, 64)
+    x, y = system.from_pixels(31.6, 32.2, z, shape)
+    img = ipicl.render(system, ipicl.Particles(x, y, z, d), shape, backend="numpy")
+    img = img / img.max() + np.random.default_rng(3).normal(0.0, 0.05, shape)
+    box = ipicl.Box(32.0, 31.9, system.d_pi(z) / system.pixel_pitch + 0.5)
+    st = fit_mod.FitSettings(lattice=False)
+    prob = fit_mod._Problem(img, system, box, 1.0, st)
+    start = np.array([x, y, z, d - 10e-6])
+    final, _, _ = fit_mod._polish_residual(prob, st, start)
+    assert abs(final[3] - d) < 0.5e-6
+    assert prob.p_residual(final) < prob.p_residual(np.array([x, y, z, d]))
+    monkeypatch.setattr(fit_mod, "_BRANCH_DESCENT", 0)
+    stopped, _, _ = fit_mod._polish_residual(prob, st, start)
+    assert abs(stopped[3] - d) > 3e-6
