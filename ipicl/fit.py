@@ -872,8 +872,11 @@ def _valley_diameters(prob, st, p, known):
     the fringe frequency. So the residual is sampled on the global search's diameter grid,
     x following the disc (:func:`_centroid_shifts`) and, at each grid diameter, the lowest of
     four fringe phases (quarter periods, one of them near the residual's branch minimum).
-    Returns up to ``grid_candidates`` basins' (x, d), best first, without those within one grid
-    step of ``known`` diameters.
+    Returns up to ``grid_candidates`` interior basins' (x, d), best first, without those within
+    one grid step of ``known`` diameters. Not the grid's ends: a minimum there is the fringe-free
+    disc of the smallest (or a fringe pattern past the largest) diameter, which in a frame beat a
+    badly phased true basin in the short screening fits (table 2: two overlapped 211 and 250 um
+    bubbles sized 20 um).
     """
     lo, hi = prob.lower[3], prob.upper[3]
     ds = np.linspace(lo, hi, st.grid_steps)
@@ -889,9 +892,9 @@ def _valley_diameters(prob, st, p, known):
     best = vals.argmin(axis=1)
     step = ds[1] - ds[0]
     out = []
-    for i in _grid_minima(vals.min(axis=1), st.grid_candidates + len(known)):
+    for i in _grid_minima(vals.min(axis=1), st.grid_candidates + len(known) + 2):
         k = 4 * i + best[i]
-        if all(abs(trial[k] - d) > step for d in known):
+        if 0 < i < ds.size - 1 and all(abs(trial[k] - d) > step for d in known):
             out.append((float(xs[k]), float(trial[k])))
     return out[:st.grid_candidates]
 
