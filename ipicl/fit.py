@@ -70,10 +70,15 @@ class FitSettings:
         Residual polish: add the basins of the phase-free likelihood
         (``mismatch.phase_free_mismatch``) to the global search's candidates. Table 1: d outliers
         7 -> 1 of 200 (+-1 px boxes), for about 0.4 s more per particle.
-    valley_scan : bool
-        Residual polish: also screen the basins of the residual sampled over the diameter grid
-        with x following the PI's disc (``_valley_diameters``): the global search's ``P_dia``
-        can be flat over the whole range for a small PI with few, aliased fringes.
+    wide_box_search : {"auto", True, False}
+        Residual polish: searches for a start far from what the box says. (1) Also screen the
+        basins of the residual sampled over the diameter grid with x following the PI's disc
+        (``_valley_diameters``): ``P_dia`` at a box whose z is far off can be flat over the whole
+        range for a small PI with few, aliased fringes. (2) Walk on along the fringe branches
+        for as long as each is the best so far (up to ``_BRANCH_DESCENT`` more per side).
+        ``"auto"``: where ``box_uncertainty_px >= WIDE_BOX_PX``. Table 2 at +-5 px: d outliers
+        33 -> 25 of 200 for 32 % more time per frame; at +-1 px it changed no outlier count
+        (17) for 35 % more time, hence off there (bench/results/table2_low_noise*.md).
     local_algorithm : str
         nlopt local optimiser: one of ``LOCAL_ALGORITHMS``.
     xtol : float
@@ -142,7 +147,7 @@ class FitSettings:
     grid_candidates: int = 2
     direct_evals: int = 100
     phase_free: bool = True
-    valley_scan: bool = True
+    wide_box_search: object = "auto"
     local_algorithm: str = "bobyqa"
     xtol: float = 1e-4
     stage1_evals: int = 80
@@ -185,6 +190,8 @@ class FitSettings:
             raise ValueError(f"polish_functional must be 'residual' or 'ssim', got {self.polish_functional!r}")
         if self.polish_local not in ("nlopt", "lm"):
             raise ValueError(f"polish_local must be 'nlopt' or 'lm', got {self.polish_local!r}")
+        if not (isinstance(self.wide_box_search, bool) or self.wide_box_search == "auto"):
+            raise ValueError(f"wide_box_search must be 'auto', True or False, got {self.wide_box_search!r}")
         if self.estimate not in ("mean", "map"):
             raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
         if not (np.isfinite(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
@@ -669,6 +676,17 @@ def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
     return lower + span * s, f
 
 
+#: Box uncertainty (pixels) from which ``wide_box_search="auto"`` searches far from the box.
+WIDE_BOX_PX = 2.0
+
+
+def _wide_box(prob, st):
+    """Whether the searches for a start far from the box run (``FitSettings.wide_box_search``)."""
+    if st.wide_box_search == "auto":
+        return prob.u >= WIDE_BOX_PX
+    return bool(st.wide_box_search)
+
+
 #: Most branches the residual polish walks on past ``branches + 3`` per side while each is the
 #: best so far (60 bubble-preset periods: 21 um of d).
 _BRANCH_DESCENT = 60
@@ -1104,6 +1122,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
     n_eff = max(prob.obs.size - 6, 1)
     if period and st.branches > 0:
         budget = max(10, st.polish_evals // 2)
+        descent = _BRANCH_DESCENT if _wide_box(prob, st) else 0
         for sgn in (-1.0, 1.0):
             prev, step = best_p, np.array([0, 0, 0, sgn * period])
             k, limit = 0, st.branches + 3
@@ -1114,7 +1133,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
                 if not lo_all[3] - period / 2 < guess[3] < hi_all[3] + period / 2:
                     break
                 p, fp = local(np.clip(guess, lo_all, hi_all), budget)
-                if fp < min(f for _, f in cands) and limit < st.branches + 3 + _BRANCH_DESCENT:
+                if fp < min(f for _, f in cands) and limit < st.branches + 3 + descent:
                     # better than every branch so far: the fringe frequency's minimum lies further
                     # on (table 2, +-5 px: 29 branches off, each 0.04 % lower), so walk on
                     limit += 1
@@ -1238,7 +1257,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
             p2 = np.r_[p1[:3], ds[0]]
             others = _starts_for(prob, p2, [d for d in ds[1:] if abs(d - ds[0]) > 1e-6])
-            if st.valley_scan:
+            if _wide_box(prob, st):
                 # from stage 1's own diameter, which its x goes with
                 others += [np.r_[x, p1[1:3], d] for x, d in _valley_diameters(prob, st, p1, ds)]
             # the phase-free likelihood's basins, each with its own place (box start: the shifts

@@ -73,6 +73,8 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(branch_dchi2=-1.0), "branch_dchi2"),
     (dict(branch_dchi2=float("nan")), "branch_dchi2"),
     (dict(polish_local="newton"), "polish_local"),
+    (dict(wide_box_search="yes"), "wide_box_search"),
+    (dict(wide_box_search=1), "wide_box_search"),
 ])
 def test_bad_inputs(kwargs, match):
     system = presets.bubble_tank()
@@ -308,7 +310,7 @@ def test_small_pi_whose_spectrum_is_flat_is_sized_by_the_valley_scan():
     p = np.array([prob.x0, prob.y0, z, found[0]])
     valley = _valley_diameters(prob, st, p, found)
     assert min(abs(v - d) for _, v in valley) < 5e-6
-    without = fit_particle(img, system, box, box_uncertainty_px=5.0, valley_scan=False)
+    without = fit_particle(img, system, box, box_uncertainty_px=5.0, wide_box_search=False)
     fit = fit_particle(img, system, box, box_uncertainty_px=5.0)
     assert abs(without.d - d) > 10e-6
     assert abs(fit.d - d) < 3e-6
@@ -327,7 +329,7 @@ def test_branch_walk_goes_on_while_each_branch_is_the_best(monkeypatch):
     img = ipicl.render(system, ipicl.Particles(x, y, z, d), shape, backend="numpy")
     img = img / img.max() + np.random.default_rng(3).normal(0.0, 0.05, shape)
     box = ipicl.Box(32.0, 31.9, system.d_pi(z) / system.pixel_pitch + 0.5)
-    st = fit_mod.FitSettings(lattice=False)
+    st = fit_mod.FitSettings(lattice=False, wide_box_search=True)
     prob = fit_mod._Problem(img, system, box, 1.0, st)
     start = np.array([x, y, z, d - 10e-6])
     final, _, _ = fit_mod._polish_residual(prob, st, start)
@@ -336,3 +338,6 @@ def test_branch_walk_goes_on_while_each_branch_is_the_best(monkeypatch):
     monkeypatch.setattr(fit_mod, "_BRANCH_DESCENT", 0)
     stopped, _, _ = fit_mod._polish_residual(prob, st, start)
     assert abs(stopped[3] - d) > 3e-6
+    # "auto" keeps a +-1 px box's walk short
+    auto, _, _ = fit_mod._polish_residual(prob, fit_mod.FitSettings(lattice=False), start)
+    assert np.array_equal(auto, stopped)
