@@ -901,10 +901,10 @@ def _valley_diameters(prob, st, p, known):
     per = _fringe_period(prob.system, p[3])
     if not per or ds.size < 2:
         return []
-    trial = (ds[:, None] + (per / 4) * np.arange(4)[None, :]).ravel()
-    trial = np.minimum(trial, hi)
-    xs = np.clip(p[0] + _centroid_shifts(prob, trial, p) - _centroid_shifts(prob, [p[3]], p)[0],
-                 prob.lower[0], prob.upper[0])
+    trial = np.minimum((ds[:, None] + (per / 4) * np.arange(4)[None, :]).ravel(), hi)
+    # one glare-point table for the trials and p's own diameter, the last entry
+    shifts = _centroid_shifts(prob, np.r_[trial, p[3]], p)
+    xs = np.clip(p[0] + shifts[:-1] - shifts[-1], prob.lower[0], prob.upper[0])
     pts = np.column_stack([xs, np.full(trial.size, p[1]), np.full(trial.size, p[2]), trial])
     vals = prob.p_residual_many(pts).reshape(ds.size, 4)
     best = vals.argmin(axis=1)
@@ -1123,6 +1123,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
     if period and st.branches > 0:
         budget = max(10, st.polish_evals // 2)
         descent = _BRANCH_DESCENT if _wide_box(prob, st) else 0
+        f_low = min(f for _, f in cands)
         for sgn in (-1.0, 1.0):
             prev, step = best_p, np.array([0, 0, 0, sgn * period])
             k, limit = 0, st.branches + 3
@@ -1133,14 +1134,15 @@ def _polish_residual(prob, st, p2, alternatives=()):
                 if not lo_all[3] - period / 2 < guess[3] < hi_all[3] + period / 2:
                     break
                 p, fp = local(np.clip(guess, lo_all, hi_all), budget)
-                if fp < min(f for _, f in cands) and limit < st.branches + 3 + descent:
+                if fp < f_low and limit < st.branches + 3 + descent:
                     # better than every branch so far: the fringe frequency's minimum lies further
                     # on (table 2, +-5 px: 29 branches off, each 0.04 % lower), so walk on
                     limit += 1
                 cands.append((p, fp))
+                f_low = min(f_low, fp)
                 # the next branch continues along the valley the last step found (z moves with d)
                 step, prev = p - prev, p
-                f_best = max(min(f for _, f in cands), 1e-300)
+                f_best = max(f_low, 1e-300)
                 if k >= st.branches and (fp - f_best) / f_best * n_eff > st.branch_dchi2:
                     break
     ps = np.array([c[0] for c in cands])
