@@ -418,16 +418,17 @@ class _Problem:
                 img = (self._share(img, bg.own, self._power_target, 2) if free else 1.0) * img + bg.own
             return np.sqrt(img) if self.st.observable == "modulus" else img
         if mode == "intensity" and bg is not None:
-            # in place: every full-snippet pass saved counts at tens of thousands of evaluations
-            f = img
-            f *= np.exp(-1j * piston_phase(self.system, x, z))
+            # the piston only turns the coupling: it is applied to that scalar, not to the field
+            turn = np.exp(-1j * piston_phase(self.system, x, z))
             if beta is None:
-                beta = self._fit_coupling(f)
+                gamma, img = self._fit_coupling(img)
+                beta = gamma / turn
+            else:
+                g = (beta * turn) * img
+                g += bg.field
+                img = g.real * g.real
+                img += g.imag * g.imag
             self.last_coupling = beta
-            g = beta * f
-            g += bg.field
-            img = g.real * g.real
-            img += g.imag * g.imag
         elif bg is not None:
             if free:
                 power = 2 if mode == "incoherent_intensity" else 1
@@ -442,7 +443,12 @@ class _Problem:
     def _lstsq(cols, target):
         """Least-squares coefficients of ``cols`` (K, P), centred here, for the centred ``target`` (P,)."""
         cols = cols - cols.mean(axis=1, keepdims=True)
-        gram = cols @ cols.T
+        k = cols.shape[0]
+        gram = np.empty((k, k))
+        # row by row: a (K, P) @ (P, K) product of a few rows costs twice the K (K + 1) / 2 dot products
+        for i in range(k):
+            for j in range(i, k):
+                gram[i, j] = gram[j, i] = np.dot(cols[i], cols[j])
         scale = np.sqrt(np.diag(gram))
         scale[scale == 0] = 1.0
         rhs = cols @ target / scale
@@ -467,12 +473,13 @@ class _Problem:
         return float(np.clip(c[0] / c[1], lo ** power, hi ** power))
 
     def _fit_coupling(self, f):
-        """Complex factor (amplitude and phase psi) of the particle's field that fits the snippet best.
+        """Complex factor (amplitude and phase psi) of the field ``f`` (M, N) that fits the snippet
+        best, and the snippet's model image ``|A exp(i psi) f + B|^2`` (M, N) with it.
 
-        ``|A exp(i psi) f + B|^2 = A^2 |f|^2 + |B|^2 + 2 A cos(psi) Re(f B*) - 2 A sin(psi) Im(f B*)``
+        ``|A exp(i psi) f + B|^2 = A^2 |f|^2 + |B|^2 + A cos(psi) 2 Re(f B*) - A sin(psi) 2 Im(f B*)``
         is linear in (A^2, A cos psi, A sin psi) with the gain and offset: least squares, then
         psi = atan2 and, for ``free_amplitude``, A^2 from the ratio of the first two coefficients
-        (A = 1 otherwise).
+        (A = 1 otherwise). The image is that sum of the columns, not a second pass over ``f``.
         """
         bg = self.background
         free = self.st.free_amplitude
@@ -487,15 +494,26 @@ class _Problem:
         if not free:
             own += bg.power
             _, c, s = self._lstsq(cols, self._power_target)
-            return np.exp(1j * float(np.arctan2(s, c))) if (c or s) else 1.0 + 0j
+            psi = float(np.arctan2(s, c)) if (c or s) else 0.0
+            return np.exp(1j * psi), self._columns_image(1.0, psi, own, re, im)
         cols[1] = bg.power.ravel()
         a2, a0, c, s = self._lstsq(cols, self._power_target)
         psi = float(np.arctan2(s, c)) if (c or s) else 0.0
-        if not a0 > 0:
-            return np.exp(1j * psi)
-        lo, hi = self.st.amplitude_range
-        amp2 = a2 / a0 if a2 > 0 else (c * c + s * s) / a0 ** 2
-        return float(np.sqrt(np.clip(amp2, lo ** 2, hi ** 2))) * np.exp(1j * psi)
+        amp = 1.0
+        if a0 > 0:
+            lo, hi = self.st.amplitude_range
+            amp2 = a2 / a0 if a2 > 0 else (c * c + s * s) / a0 ** 2
+            amp = float(np.sqrt(np.clip(amp2, lo ** 2, hi ** 2)))
+        img = own * (amp * amp)
+        img += bg.power
+        return amp * np.exp(1j * psi), self._columns_image(amp, psi, img, re, im)
+
+    @staticmethod
+    def _columns_image(amp, psi, base, re, im):
+        """``base + amp (cos(psi) re + sin(psi) im)`` (M, N), written into ``base``."""
+        base += re * (amp * np.cos(psi))
+        base += im * (amp * np.sin(psi))
+        return base
 
     def coupling(self, p):
         """Complex factor ``A exp(i psi)`` of the particle's piston-free field against the background's, at p.

@@ -203,6 +203,12 @@ class _Joint:
         x, y, z, d = row
         return render(self.system, Particles(x, y, z, d), self.shape, mode="field", **self._kw)
 
+    def fields(self, rows):
+        """Fields (K, M, N), complex, of the particles (x, y, z, d) of ``rows`` (K, 4), each alone
+        on the window: one batched render (:func:`ipicl.render_each`)."""
+        return render_each(self.system, Particles._built(np.asarray(rows, float)), self.shape, mode="field",
+                           **self._kw)
+
     def image(self, v, fields=None):
         """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4)); ``fields``:
         their :meth:`field`, where already rendered."""
@@ -292,10 +298,12 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
         scale = 0.5 / np.maximum(cur["sim"], 1e-12) if modulus else 1.0
         cols = []
         for k in move:
+            # the 8 central-difference neighbours of particle k in one batched render
+            shifted = p[k] + np.concatenate([np.diag(steps[k]), -np.diag(steps[k])])
+            each = joint.fields(shifted).reshape(8, -1)
+            each *= np.exp(-1j * piston_phase(system, shifted[:, 0], shifted[:, 2]))[:, None]
             for j in range(4):
-                dp = np.zeros(4)
-                dp[j] = steps[k, j]
-                dfield = (field(p[k] + dp) - field(p[k] - dp)) / (2 * steps[k, j])
+                dfield = (each[j] - each[4 + j]) / (2 * steps[k, j])
                 cols.append(2 * (conj_tot * cur["c"][k] * dfield).real * scale)
         for k in range(n):
             cols.append(2 * (conj_tot * 1j * cur["c"][k] * cur["fields"][k]).real * scale)

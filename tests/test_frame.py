@@ -5,7 +5,7 @@ import ipicl
 from ipicl import presets, synth
 from ipicl.fit import FitSettings, _Problem, piston_phase, snippet_window
 from ipicl._parallel import process_pool
-from ipicl.frame import _background, overlap_clusters
+from ipicl.frame import _background, _Joint, overlap_clusters
 
 
 def true_boxes(system, truth, shape, rng=None, err=0.0):
@@ -39,6 +39,40 @@ def test_cached_background_equals_full_rerender():
     cached_inc = prob._render(p, "incoherent_intensity")
     full_inc = ipicl.render(system, truth, shape, window=window, backend="numpy", mode="incoherent_intensity")
     assert np.linalg.norm(cached_inc - full_inc) <= 1e-6 * np.linalg.norm(full_inc)
+
+
+@pytest.mark.parametrize("free", [False, True])
+def test_fitted_coupling_image_equals_the_render_with_that_coupling(free):
+    """With the coupling fitted, the model image is summed from the fit's own columns; it must be
+    |beta f + B|^2 formed directly from the field with that coupling."""
+    system = presets.bubble_tank()
+    shape = (200, 240)
+    img, truth = synth.dense_frame(system, n=4, shape=shape, seed=5, noise_var=0.01)
+    boxes = true_boxes(system, truth, shape)
+    st = FitSettings(free_amplitude=free)
+    window = snippet_window(shape, boxes[0], 1.0)
+    bg = _background(system, shape, window, truth[[1, 2, 3]], st, [np.exp(0.7j), 1.0, np.exp(-2.1j)])
+    prob = _Problem(img, system, boxes[0], 1.0, st, background=bg, window=window)
+    # off the truth, so that the fitted amplitude is not 1 where it is free
+    p = np.array([truth.x[0] + 3e-6, truth.y[0], truth.z[0] + 20e-6, truth.d[0] + 0.4e-6])
+    fitted = prob._render(p, "intensity")
+    beta = prob.last_coupling
+    direct = prob._render(p, "intensity", beta=beta)
+    assert np.linalg.norm(fitted - direct) <= 1e-12 * np.linalg.norm(direct)
+    assert (abs(abs(beta) - 1.0) > 1e-3) if free else (abs(abs(beta) - 1.0) < 1e-12)
+
+
+def test_joint_batched_fields_equal_one_render_each():
+    system = presets.bubble_tank()
+    shape = (200, 240)
+    img, truth = synth.dense_frame(system, n=3, shape=shape, seed=5, noise_var=0.0)
+    boxes = true_boxes(system, truth, shape)
+    joint = _Joint(img, system, boxes, [0, 1, 2], dict.fromkeys(range(3), 1.0 + 0j), FitSettings(), 1.0)
+    rows = np.c_[truth.x, truth.y, truth.z, truth.d] + np.array([2e-6, -1e-6, 5e-6, 0.1e-6])
+    batched = joint.fields(rows)
+    for k, row in enumerate(rows):
+        one = joint.field(row)
+        assert np.linalg.norm(batched[k] - one) <= 1e-12 * np.linalg.norm(one)
 
 
 def test_bad_joint_max():

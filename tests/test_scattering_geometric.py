@@ -203,10 +203,17 @@ def test_single_angle_fast_path_equals_the_vector_path(m):
     """One angle is traced with plain floats (the optimiser's case); it must equal the array path."""
     theta = np.r_[0.0, np.linspace(1e-6, np.pi - 1e-6, 97), np.pi, np.radians([82.79, 60.0, 137.5])]
     orders = (0, 1, 2, 3)
-    vec = geometric._trace_rays(m, theta, orders)
+    vec = geometric._trace_rays_array(m, theta, orders)
     for j, th in enumerate(theta):
         one = geometric._trace_rays(m, np.array([th]), orders)
         assert np.array_equal(one.exists[:, 0], vec.exists[:, j])
         for name in ("tau", "tau_prime", "w", "dtheta_dtau", "divergence"):
             a, b = getattr(one, name)[:, 0], getattr(vec, name)[:, j]
             assert np.allclose(a, b, rtol=1e-12, atol=1e-12, equal_nan=True), (name, th)
+    # a small batch (an optimiser's finite differences) is traced one angle at a time
+    for j in range(0, theta.size, geometric._SCALAR_ANGLES):
+        part = theta[j:j + geometric._SCALAR_ANGLES]
+        few, ref = geometric._trace_rays(m, part, orders), geometric._trace_rays_array(m, part, orders)
+        assert np.array_equal(few.exists, ref.exists) and np.array_equal(few.theta, part)
+        for name in ("tau", "tau_prime", "w", "dtheta_dtau", "divergence"):
+            assert np.allclose(getattr(few, name), getattr(ref, name), rtol=1e-12, atol=1e-12), (name, j)

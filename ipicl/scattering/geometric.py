@@ -336,9 +336,23 @@ def _trace_ray1(m, theta, orders):
     return Rays(fams, theta, exists, tau, taup, w, rate, divergence)
 
 
+#: Up to this many angles are traced one at a time in plain floats (:func:`_trace_ray1`): an
+#: optimiser's batch of finite-difference candidates costs a tenth of the array path that way.
+_SCALAR_ANGLES = 8
+
+
 def _trace_rays(m, theta, orders):
     if theta.size == 1:
         return _trace_ray1(m, theta, orders)
+    if theta.size <= _SCALAR_ANGLES:
+        one = [_trace_ray1(m, theta[j:j + 1], orders) for j in range(theta.size)]
+        return Rays(one[0].families, theta, *(np.hstack([getattr(r, name) for r in one]) for name in
+                                              ("exists", "tau", "tau_prime", "w", "dtheta_dtau", "divergence")))
+    return _trace_rays_array(m, theta, orders)
+
+
+def _trace_rays_array(m, theta, orders):
+    """:func:`_trace_rays` vectorised over the angles (many angles: tables, sweeps)."""
     fams = _families(m, orders)
     n_f, n_t = len(fams), theta.size
     exists = np.zeros((n_f, n_t), dtype=bool)
