@@ -1276,10 +1276,18 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             scale = abs(float(prob.system.b_tot(p1[2])) / float(prob.system.b_tot(p0[2])))
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
             p2 = np.r_[p1[:3], ds[0]]
-            others = _starts_for(prob, p2, [d for d in ds[1:] if abs(d - ds[0]) > 1e-6])
+            extra = [d for d in ds[1:] if abs(d - ds[0]) > 1e-6]
             if _wide_box(prob, st):
+                # stage 1 placed the fringe-free disc for its own diameter: another diameter's x
+                # keeps that disc in place (table 2, +-5 px: 209 um bubbles sized 108 um, their
+                # true basin screened from the x of the wrong one, 30 um off)
+                shifts = _centroid_shifts(prob, np.r_[extra, p1[3]], p1)
+                others = [np.r_[np.clip(p1[0] + sh - shifts[-1], prob.lower[0], prob.upper[0]), p1[1:3], d]
+                          for sh, d in zip(shifts[:-1], extra)]
                 # from stage 1's own diameter, which its x goes with
                 others += [np.r_[x, p1[1:3], d] for x, d in _valley_diameters(prob, st, p1, ds)]
+            else:
+                others = _starts_for(prob, p2, extra)
             # the phase-free likelihood's basins, each with its own place (box start: the shifts
             # cover the box's uncertainty)
             if st.phase_free:

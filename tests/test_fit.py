@@ -317,6 +317,22 @@ def test_small_pi_whose_spectrum_is_flat_is_sized_by_the_valley_scan():
     assert abs(fit.x - x) < system.object_pixel_size
 
 
+def test_wide_box_screens_other_diameters_with_the_disc_in_place():
+    # table 2's frame 730 at +-5 px: a 209 um bubble 2.6 mm from focus with the light of its
+    # neighbours in its snippet. The global search's best basin is ~125 um and stage 1 puts x where
+    # that diameter's disc lies, 30 um from the truth; the true basin (also found) was screened from
+    # that x and lost (sized 108.8 um). Each other diameter now starts with x following the disc.
+    system = presets.bubble_tank()
+    shape = (560, 560)
+    img, truth = synth.dense_frame(system, n=20, shape=shape, seed=730, noise_var=0.001)
+    e = np.random.default_rng(731).uniform(-1, 1, (20, 3))[0] * 5
+    col, row = system.to_pixels(truth.x[0], truth.y[0], truth.z[0], shape)
+    box = ipicl.Box(float(col) + e[0], float(row) + e[1], system.d_pi(truth.z[0]) / system.pixel_pitch + e[2])
+    fit = fit_particle(img, system, box, box_uncertainty_px=5.0)
+    assert abs(fit.d - truth.d[0]) < 2e-6
+    assert abs(fit.x - truth.x[0]) < system.object_pixel_size
+
+
 def test_branch_walk_goes_on_while_each_branch_is_the_best(monkeypatch):
     # a 225 um bubble near focus, the polish started 10 um (28 fringe branches) low with the
     # lattice off: the residual falls branch by branch towards the true fringe frequency
