@@ -3,7 +3,9 @@
 The paper optimises all 4N parameters of a frame at once. Here:
 
 * **Overlap clusters.** Particles whose PI footprints (box disc grown by a margin) do not touch
-  are independent: the frame splits into connected components, each solved on its own.
+  are independent: the frame splits into connected components, each solved on its own. A
+  particle whose snippet window holds part of another cluster's PI is then refitted with that
+  PI in its background (``_boundary_pass``).
 * **Cached fields.** Inside a cluster one particle moves at a time; the complex field and the
   no-interference image of all the others are rendered once on that particle's window and kept,
   so one evaluation re-renders a single particle (``_Background``).
@@ -148,7 +150,8 @@ class FrameFit:
     seconds : float
         Wall time of the frame.
     timings : dict
-        Seconds per sweep and per cluster.
+        ``"clusters"``: wall seconds of each cluster's solve; ``"boundary"``: of the refits of
+        particles whose window holds another cluster's PI (split frames of several clusters).
     amplitude : ndarray of shape (N,)
         Fitted field amplitude of each particle relative to the modelled one (1 unless
         ``free_amplitude``; relative to the others of its cluster; nan where it failed).
@@ -534,6 +537,65 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
     return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
 
 
+def _intruders(shape, boxes, clusters, u, margin_px):
+    """For each particle, the particles of other clusters whose box disc, grown by ``margin_px``,
+    reaches into its snippet window: {i: [j, ...]}, only the particles that have any."""
+    label = np.empty(len(boxes), int)
+    for k, c in enumerate(clusters):
+        label[c] = k
+    xy = np.array([[b.x_px, b.y_px] for b in boxes], float)
+    reach = np.array([0.5 * b.d_px + margin_px for b in boxes])
+    out = {}
+    for i, b in enumerate(boxes):
+        r0, c0, nr, nc = snippet_window(shape, b, u)
+        # the nearest point of the window's pixel area to each disc centre
+        dc = np.clip(xy[:, 0], c0 - 0.5, c0 + nc - 0.5) - xy[:, 0]
+        dr = np.clip(xy[:, 1], r0 - 0.5, r0 + nr - 0.5) - xy[:, 1]
+        hits = np.nonzero((np.hypot(dc, dr) < reach) & (label != label[i]))[0]
+        if hits.size:
+            out[i] = [int(j) for j in hits]
+    return out
+
+
+def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin_px):
+    """Refit each particle whose window holds part of another cluster's PI, that PI in the model.
+
+    Clusters are those of touching PI discs, but a particle's snippet is a square around its
+    disc (plus the box uncertainty), and its corners can hold the rim of a PI of another
+    cluster. Solved apart, that PI is unexplained signal in the snippet: a dim particle was
+    sized from it (table 2, frame 760: a 22.7 um bubble whose window held the edge of a bright
+    PI sized 132 um, its significance 0). Here the particle's background holds its cluster and
+    those PIs at their estimates; it is refitted from its estimate with its diameter basins
+    screened again, and the refit kept where it explains the snippet better than the estimate
+    does under the same model. Either way its mismatches and status are those of this model.
+    Updates ``fits``, ``est`` and ``coupling`` in place.
+    """
+    label = {i: k for k, c in enumerate(clusters) for i in c}
+    for i, extra in _intruders(img.shape, boxes, clusters, u, margin_px).items():
+        if est[i] is None or fits[i].status == "failed":
+            continue
+        others = [j for j in clusters[label[i]] + extra
+                  if j != i and est[j] is not None and fits[j].status != "failed"]
+        ti = time.perf_counter()
+        window = snippet_window(img.shape, boxes[i], u)
+        sel = np.array([est[j] for j in others])
+        bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
+                         [coupling[j] for j in others])
+        old = fits[i]
+        try:
+            prob = _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+            f_old = prob.p_residual(est[i])
+        except ValueError:
+            continue
+        prob.evals = old.evaluations
+        fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
+        if fit.status != "failed" and fit.mismatch["residual"] < f_old:
+            fits[i], est[i] = fit, np.array([fit.x, fit.y, fit.z, fit.d])
+        else:
+            fits[i] = _finish(prob, st, ti - old.seconds, old.initial, est[i], old.uncertainty)
+        coupling[i] = prob.coupling(est[i])
+
+
 _WORKER = {}
 
 
@@ -566,7 +628,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         screened again; later ones run only the final stage. A particle alone in its cluster is
         fitted once.
     split : bool
-        Solve overlap clusters independently (False: the whole frame is one cluster).
+        Solve overlap clusters independently (False: the whole frame is one cluster). A particle
+        whose snippet window holds part of another cluster's PI is then refitted once with that
+        PI, at its estimate, in the model.
     margin_px : float, optional
         Growth of each box disc for the clustering; default ``box_uncertainty_px + 4``.
     joint_max : int
@@ -630,11 +694,16 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
             solved = [futures[k].result() for k in range(len(clusters))]
     fits = [None] * len(boxes)
+    est = [None] * len(boxes)
     coupling = np.ones(len(boxes), complex)
     for per_particle, _ in solved:
-        for i, (fit, _, beta) in per_particle.items():
-            fits[i], coupling[i] = fit, beta
+        for i, (fit, e, beta) in per_particle.items():
+            fits[i], est[i], coupling[i] = fit, e, beta
     timings = {"clusters": [seconds for _, seconds in solved]}
+    if split and len(clusters) > 1:
+        tb = time.perf_counter()
+        _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin)
+        timings["boundary"] = time.perf_counter() - tb
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):
         if not np.all(np.isfinite(xyzd[i])):

@@ -5,7 +5,7 @@ import ipicl
 from ipicl import presets, synth
 from ipicl.fit import FitSettings, _Problem, piston_phase, snippet_window
 from ipicl._parallel import process_pool
-from ipicl.frame import _background, _Joint, overlap_clusters
+from ipicl.frame import _background, _intruders, _Joint, overlap_clusters
 
 
 def true_boxes(system, truth, shape, rng=None, err=0.0):
@@ -362,3 +362,31 @@ def test_batched_evaluations_equal_one_at_a_time(free_amplitude):
         np.testing.assert_allclose(prob.p_residual_many(ps), loop_res, rtol=1e-10, atol=0)
         np.testing.assert_allclose(prob.p_dia_many(ps), loop_dia, rtol=1e-10, atol=0)
         assert prob.evals == 2 * evals
+
+
+def test_intruders_are_other_clusters_discs_reaching_into_a_window():
+    # B's disc lies in the corner of A's window without touching A's grown disc; C is far away
+    boxes = [ipicl.Box(100, 100, 60), ipicl.Box(138, 138, 10), ipicl.Box(300, 300, 20)]
+    clusters = overlap_clusters(boxes, 5.0)
+    assert clusters == [[0], [1], [2]]
+    assert _intruders((400, 400), boxes, clusters, 1.0, 5.0) == {0: [1]}
+    # the same discs in one cluster are its members, not intruders
+    assert _intruders((400, 400), boxes, [[0, 1], [2]], 1.0, 5.0) == {}
+
+
+def test_boundary_pass_models_another_clusters_pi_in_the_window():
+    """Table 2, frame 760: a dim 22.7 um bubble whose window holds the rim of a bright PI of
+    another cluster was sized 132 um with that PI unexplained; with it in the model the bubble
+    is sized within a few fringe periods."""
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=760, noise_var=0.001)
+    idx = [1, 2, 18]
+    err = np.random.default_rng(761).uniform(-1, 1, (20, 3))[idx]
+    sub = truth[idx]
+    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2]) for b, e in zip(true_boxes(system, sub, img.shape), err)]
+    res = ipicl.fit_frame(img, system, boxes)
+    assert res.clusters == [[0, 1], [2]]
+    assert "boundary" in res.timings
+    d_err = np.abs(res.particles.d - sub.d)
+    assert d_err[1] < 3e-6, d_err * 1e6
+    assert np.all(d_err < 3e-6)
