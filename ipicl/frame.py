@@ -499,10 +499,11 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
             adopt(polished, beta, tj)
         # a particle the joint fit leaves doubtful may sit in a wrong diameter basin, chosen in the
         # sweeps while its neighbours were still off: its basins are screened again with them in
-        # place, and the result kept where the cluster's residual drops. Not a low_signal one:
-        # the data barely show it, and at the paper's noise most particles are (table 2: 88 of
-        # 200), where re-screening them too cost 8 % more time for no clear gain
-        doubtful = [i for i in live if fits[i].status in _DOUBTFUL]
+        # place, and the result kept where the cluster's residual drops. A low_signal one too:
+        # in a wrong basin next to a brighter PI a particle explains little of its snippet
+        # (table 2, frame 700: a 42.8 um bubble under two others sized 66 um, its residual 0.92
+        # against the truth's 0.77)
+        doubtful = [i for i in live if fits[i].status in _DOUBTFUL + ("low_signal",)]
         if doubtful:
             tr = time.perf_counter()
             saved = [dict(est), dict(fits), dict(coupling)]

@@ -390,3 +390,19 @@ def test_boundary_pass_models_another_clusters_pi_in_the_window():
     d_err = np.abs(res.particles.d - sub.d)
     assert d_err[1] < 3e-6, d_err * 1e6
     assert np.all(d_err < 3e-6)
+
+
+def test_low_signal_particle_of_a_cluster_is_screened_again_with_its_neighbours_in_place():
+    """Table 2, frame 700: a 42.8 um bubble under two brighter PIs settles in a wrong basin
+    during the sweeps (+23 um, low_signal); screened again after the joint fit it is within a
+    few fringe periods, and so are its neighbours."""
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=700, noise_var=0.001)
+    idx = [1, 14, 15]
+    err = np.random.default_rng(701).uniform(-1, 1, (20, 3))[idx]
+    sub = truth[idx]
+    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2]) for b, e in zip(true_boxes(system, sub, img.shape), err)]
+    res = ipicl.fit_frame(img, system, boxes)
+    assert res.clusters == [[0, 1, 2]]
+    d_err = np.abs(res.particles.d - sub.d)
+    assert np.all(d_err < 4e-6), d_err * 1e6
