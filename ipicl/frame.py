@@ -500,9 +500,9 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
         # a particle the joint fit leaves doubtful may sit in a wrong diameter basin, chosen in the
         # sweeps while its neighbours were still off: its basins are screened again with them in
         # place, and the result kept where the cluster's residual drops. A low_signal one too:
-        # in a wrong basin next to a brighter PI a particle explains little of its snippet
-        # (table 2, frame 700: a 42.8 um bubble under two others sized 66 um, its residual 0.92
-        # against the truth's 0.77)
+        # in a wrong basin under overlapping PIs a particle explains little of its snippet
+        # (table 2, frame 700: a 42.8 um bubble almost covered by two others, sized 66 um, its
+        # residual 0.92 against the truth's 0.77)
         doubtful = [i for i in live if fits[i].status in _DOUBTFUL + ("low_signal",)]
         if doubtful:
             tr = time.perf_counter()

@@ -374,16 +374,22 @@ def test_intruders_are_other_clusters_discs_reaching_into_a_window():
     assert _intruders((400, 400), boxes, [[0, 1], [2]], 1.0, 5.0) == {}
 
 
+def _table2_subframe(seed, idx):
+    """Frame ``seed`` of bench/table2.py at noise 0.001 with only the boxes ``idx`` (+-1 px
+    errors, the benchmark's draws): (image, system, boxes, truth of those particles)."""
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=seed, noise_var=0.001)
+    err = np.random.default_rng(seed + 1).uniform(-1, 1, (20, 3))[idx]
+    sub = truth[idx]
+    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2]) for b, e in zip(true_boxes(system, sub, img.shape), err)]
+    return img, system, boxes, sub
+
+
 def test_boundary_pass_models_another_clusters_pi_in_the_window():
     """Table 2, frame 760: a dim 22.7 um bubble whose window holds the rim of a bright PI of
     another cluster was sized 132 um with that PI unexplained; with it in the model the bubble
     is sized within a few fringe periods."""
-    system = presets.bubble_tank()
-    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=760, noise_var=0.001)
-    idx = [1, 2, 18]
-    err = np.random.default_rng(761).uniform(-1, 1, (20, 3))[idx]
-    sub = truth[idx]
-    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2]) for b, e in zip(true_boxes(system, sub, img.shape), err)]
+    img, system, boxes, sub = _table2_subframe(760, [1, 2, 18])
     res = ipicl.fit_frame(img, system, boxes)
     assert res.clusters == [[0, 1], [2]]
     assert "boundary" in res.timings
@@ -393,15 +399,10 @@ def test_boundary_pass_models_another_clusters_pi_in_the_window():
 
 
 def test_low_signal_particle_of_a_cluster_is_screened_again_with_its_neighbours_in_place():
-    """Table 2, frame 700: a 42.8 um bubble under two brighter PIs settles in a wrong basin
-    during the sweeps (+23 um, low_signal); screened again after the joint fit it is within a
-    few fringe periods, and so are its neighbours."""
-    system = presets.bubble_tank()
-    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=700, noise_var=0.001)
-    idx = [1, 14, 15]
-    err = np.random.default_rng(701).uniform(-1, 1, (20, 3))[idx]
-    sub = truth[idx]
-    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2]) for b, e in zip(true_boxes(system, sub, img.shape), err)]
+    """Table 2, frame 700: a 42.8 um bubble almost covered by two others (IoA 0.95) settles in
+    a wrong basin during the sweeps (+23 um, low_signal); screened again after the joint fit it
+    is within a few fringe periods, and so are its neighbours."""
+    img, system, boxes, sub = _table2_subframe(700, [1, 14, 15])
     res = ipicl.fit_frame(img, system, boxes)
     assert res.clusters == [[0, 1, 2]]
     d_err = np.abs(res.particles.d - sub.d)
