@@ -41,17 +41,24 @@ def test_cached_background_equals_full_rerender():
     assert np.linalg.norm(cached_inc - full_inc) <= 1e-6 * np.linalg.norm(full_inc)
 
 
-@pytest.mark.parametrize("free", [False, True])
-def test_fitted_coupling_image_equals_the_render_with_that_coupling(free):
-    """With the coupling fitted, the model image is summed from the fit's own columns; it must be
-    |beta f + B|^2 formed directly from the field with that coupling."""
+def _four_particles(free_amplitude, couplings=None):
+    """Four overlapping bubbles (noise 0.01) and particle 0's window with the other three as its
+    cached background: (system, image, truth, boxes, settings, window, background)."""
     system = presets.bubble_tank()
     shape = (200, 240)
     img, truth = synth.dense_frame(system, n=4, shape=shape, seed=5, noise_var=0.01)
     boxes = true_boxes(system, truth, shape)
-    st = FitSettings(free_amplitude=free)
+    st = FitSettings(free_amplitude=free_amplitude)
     window = snippet_window(shape, boxes[0], 1.0)
-    bg = _background(system, shape, window, truth[[1, 2, 3]], st, [np.exp(0.7j), 1.0, np.exp(-2.1j)])
+    bg = _background(system, shape, window, truth[[1, 2, 3]], st, couplings)
+    return system, img, truth, boxes, st, window, bg
+
+
+@pytest.mark.parametrize("free", [False, True])
+def test_fitted_coupling_image_equals_the_render_with_that_coupling(free):
+    """With the coupling fitted, the model image is summed from the fit's own columns; it must be
+    |beta f + B|^2 formed directly from the field with that coupling."""
+    system, img, truth, boxes, st, window, bg = _four_particles(free, [np.exp(0.7j), 1.0, np.exp(-2.1j)])
     prob = _Problem(img, system, boxes[0], 1.0, st, background=bg, window=window)
     # off the truth, so that the fitted amplitude is not 1 where it is free
     p = np.array([truth.x[0] + 3e-6, truth.y[0], truth.z[0] + 20e-6, truth.d[0] + 0.4e-6])
@@ -343,13 +350,7 @@ def test_lone_particle_on_a_bound_gets_its_basins_screened_again():
 def test_batched_evaluations_equal_one_at_a_time(free_amplitude):
     # the global grids and scans render their candidates in one call (render_each): the same
     # values as one render each, with the others' cached background and without it
-    system = presets.bubble_tank()
-    shape = (200, 240)
-    img, truth = synth.dense_frame(system, n=4, shape=shape, seed=5, noise_var=0.01)
-    boxes = true_boxes(system, truth, shape)
-    st = FitSettings(free_amplitude=free_amplitude)
-    window = snippet_window(shape, boxes[0], 1.0)
-    bg = _background(system, shape, window, truth[[1, 2, 3]], st)
+    system, img, truth, boxes, st, window, bg = _four_particles(free_amplitude)
     assert bg is not None
     rng = np.random.default_rng(3)
     p = np.array([truth.x[0], truth.y[0], truth.z[0], truth.d[0]])
