@@ -1,9 +1,18 @@
-"""Local worker processes: one BLAS thread each, spawned (an OpenCL context does not survive a fork)."""
+"""Local worker processes: one BLAS thread each, spawned (an OpenCL context does not survive a fork).
+
+The fits run their BLAS on one thread in the calling process too (:func:`one_blas_thread`), so
+a frame comes out the same bit for bit whether it was fitted here or in a worker.
+"""
 
 from concurrent.futures import ProcessPoolExecutor
 import contextlib
+import functools
 import multiprocessing
 import os
+
+# scipy brings its own OpenBLAS, loaded with scipy.linalg: loaded here, it is limited with numpy's
+import scipy.linalg  # noqa: F401
+from threadpoolctl import threadpool_limits
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
@@ -37,3 +46,21 @@ def process_pool(workers, initializer=None, initargs=()):
             yield pool
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def one_blas_thread(func):
+    """Run ``func`` with this process's BLAS limited to one thread (threadpoolctl).
+
+    A multi-threaded BLAS splits its sums differently from a single-threaded one, and optimiser
+    paths follow the round-off: on the 2-core AMD EPYC host, a frame fitted in this process after
+    the scattering tables had been filled by a two-thread render came out with z 5e-6 relative
+    away from the same frame fitted in a worker. So the fits and the cached tables run on one
+    BLAS thread wherever they run, as the workers do. Their products are small (snippets of
+    about 10^4 pixels), where threads waiting on a busy core cost more than they give (a 1.3 ms
+    render took 32 ms); the parallelism is the frame and cluster processes'.
+    """
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return func(*args, **kwargs)
+    return wrapper

@@ -43,6 +43,7 @@ import time
 import numpy as np
 
 from . import mismatch
+from ._parallel import one_blas_thread
 from .render import render, render_each
 from .scene import Emitters, Particles, illumination_phase
 
@@ -1180,6 +1181,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
     return final, dict(zip("xyzd", (float(v) for v in spread))), width
 
 
+@one_blas_thread
 def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     """Recover (x, y, z, d) of one bubble or droplet from its image and a detection box.
 

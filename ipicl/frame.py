@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from . import mismatch
-from ._parallel import process_pool
+from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
                   _solve, _gauss_newton_covariance, piston_phase, snippet_window)
 from .render import footprints, render, render_each
@@ -609,6 +609,7 @@ def _cluster_task(cluster):
     return _fit_cluster(*w["args"], cluster, w["st"], *w["rest"])
 
 
+@one_blas_thread
 def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=True, margin_px=None,
               joint_max=8, workers=1, **settings):
     """Fit every particle of a frame, overlapping particles together.
@@ -639,8 +640,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         parameters (0: none). The cost grows with the square of the cluster size.
     workers : int
         Local processes the overlap clusters are shared out to (1: this process). Clusters are
-        independent, so the result is the same, bit for bit where this process also runs one
-        BLAS thread (a multi-threaded BLAS rounds differently, which moves optimiser paths by
+        independent, so the result is the same, bit for bit: BLAS runs on one thread here as in
+        the workers (a multi-threaded BLAS rounds differently, which moves optimiser paths by
         round-off). Each worker is a fresh single-threaded process (about a second to start and
         fill its caches) that opens its own OpenCL context. For a batch of frames,
         running frames in parallel (``ipicl fit``, :func:`ipicl.fit_frames`) keeps more cores busy;

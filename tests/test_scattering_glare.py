@@ -160,3 +160,20 @@ def test_emitter_table_speed():
     start = time.perf_counter()
     emitter_table(BUBBLE, d, theta)
     assert time.perf_counter() - start < 0.1
+
+
+def test_correction_table_rows_do_not_depend_on_the_callers_blas_threads():
+    """A cached row is reused by every later fit: filled under a two-thread BLAS (a render in a
+    script) it must equal the row a single-threaded worker computes, bit for bit."""
+    from threadpoolctl import threadpool_limits
+
+    from ipicl.scattering.glare import _CorrectionTable
+
+    rows = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            table = _CorrectionTable(1.0 / 1.333, "perpendicular", (0, 1, 2))
+            table.ensure(200.0, 2000.0)
+            rows.append(table.values.copy())
+    assert rows[0].shape == rows[1].shape and rows[0].size > 0
+    assert np.array_equal(rows[0], rows[1], equal_nan=True)

@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from .._parallel import one_blas_thread
 from . import _validate
 from .debye import _remove_diffraction, debye_coefficients
 from .geometric import _family_columns, _go_amplitudes, _traced, go_amplitudes, trace_rays
@@ -216,7 +217,10 @@ class _CorrectionTable:
         self.j0 = 0
         self.values = np.empty((0, len(orders), _THETA_GRID.size))
 
+    @one_blas_thread
     def _row(self, j):
+        # one BLAS thread: a cached row is reused by every later fit, whose results must not
+        # depend on the threads of the process that happened to fill the table
         c = order_corrections(self.m, math.exp(j * _LOG_X_STEP), _THETA_GRID, self.orders, self.pol)
         idx = np.arange(_THETA_GRID.size)
         for row in c:
