@@ -334,7 +334,7 @@ class BatchRun:
 
 def _versions():
     out = {"python": platform.python_version()}
-    for name in ("ipicl", "numpy", "scipy", "pyopencl", "nlopt", "skimage", "distributed"):
+    for name in ("ipicl", "numpy", "scipy", "pyopencl", "nlopt", "skimage", "threadpoolctl", "distributed"):
         try:
             mod = __import__(name)
             out[name] = getattr(mod, "__version__", "?")
