@@ -10,8 +10,6 @@ import functools
 import multiprocessing
 import os
 
-# scipy brings its own OpenBLAS, loaded with scipy.linalg: loaded here, it is limited with numpy's
-import scipy.linalg  # noqa: F401
 from threadpoolctl import threadpool_limits
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")

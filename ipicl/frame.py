@@ -414,6 +414,18 @@ def _joint_spread(joint, est):
     return np.sqrt(np.abs(np.diag(cov))).reshape(n, 4)
 
 
+def _problem_among(img, system, boxes, i, others, est, coupling, st, u):
+    """Particle i's problem on its snippet window, the particles ``others`` in its background at
+    their estimates ``est[j]`` and couplings ``coupling[j]`` (no background where none)."""
+    window = snippet_window(img.shape, boxes[i], u)
+    bg = None
+    if others:
+        sel = np.array([est[j] for j in others])
+        bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
+                         [coupling[j] for j in others])
+    return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+
+
 #: Statuses after which a particle's diameter basins are screened again where its fit ended.
 _DOUBTFUL = ("at_bound", "poor_fit")
 
@@ -432,14 +444,8 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
     order = sorted(cluster, key=lambda i: -_brightness(img, boxes[i]))
 
     def problem(i):
-        others = [j for j in cluster if j != i and est.get(j) is not None]
-        window = snippet_window(img.shape, boxes[i], u)
-        bg = None
-        if others:
-            sel = np.array([est[j] for j in others])
-            bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
-                             [coupling[j] for j in others])
-        return _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+        return _problem_among(img, system, boxes, i, [j for j in cluster if j != i and est.get(j) is not None],
+                              est, coupling, st, u)
 
     # a lone particle's problem does not change from sweep to sweep: one is enough
     for sweep in range(int(sweeps) if len(cluster) > 1 else 1):
@@ -578,13 +584,9 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
         others = [j for j in clusters[label[i]] + extra
                   if j != i and est[j] is not None and fits[j].status != "failed"]
         ti = time.perf_counter()
-        window = snippet_window(img.shape, boxes[i], u)
-        sel = np.array([est[j] for j in others])
-        bg = _background(system, img.shape, window, Particles(sel[:, 0], sel[:, 1], sel[:, 2], sel[:, 3]), st,
-                         [coupling[j] for j in others])
         old = fits[i]
         try:
-            prob = _Problem(img, system, boxes[i], u, st, background=bg, window=window)
+            prob = _problem_among(img, system, boxes, i, others, est, coupling, st, u)
             f_old = prob.p_residual(est[i])
         except ValueError:
             continue

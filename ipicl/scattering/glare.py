@@ -218,9 +218,12 @@ class _CorrectionTable:
         self.values = np.empty((0, len(orders), _THETA_GRID.size))
 
     @one_blas_thread
+    def _rows(self, j_lo, j_hi):
+        """Rows j_lo to j_hi - 1, on one BLAS thread: a cached row is reused by every later fit,
+        whose results must not depend on the threads of the process that happened to fill it."""
+        return np.stack([self._row(j) for j in range(j_lo, j_hi)])
+
     def _row(self, j):
-        # one BLAS thread: a cached row is reused by every later fit, whose results must not
-        # depend on the threads of the process that happened to fill the table
         c = order_corrections(self.m, math.exp(j * _LOG_X_STEP), _THETA_GRID, self.orders, self.pol)
         idx = np.arange(_THETA_GRID.size)
         for row in c:
@@ -237,15 +240,15 @@ class _CorrectionTable:
         n = self.values.shape[0]
         if n == 0:
             self.j0 = j_lo
-            self.values = np.stack([self._row(j) for j in range(j_lo, j_hi + 1)])
+            self.values = self._rows(j_lo, j_hi + 1)
             return
         if j_lo < self.j0:
-            low = np.stack([self._row(j) for j in range(j_lo, self.j0)])
+            low = self._rows(j_lo, self.j0)
             self.values = np.concatenate([low, self.values])
             self.j0 = j_lo
         top = self.j0 + self.values.shape[0] - 1
         if j_hi > top:
-            high = np.stack([self._row(j) for j in range(top + 1, j_hi + 1)])
+            high = self._rows(top + 1, j_hi + 1)
             self.values = np.concatenate([self.values, high])
 
     def lookup(self, x, theta):
