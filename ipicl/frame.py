@@ -19,6 +19,10 @@ The paper optimises all 4N parameters of a frame at once. Here:
   the cluster's window (each d held to its fringe branch), and each particle's neighbouring
   fringe branches are tried again with its neighbours in place: one-at-a-time sweeps stop where
   two overlapping particles would have to move together.
+* **Restarts where the model falls short.** A particle whose snippet the cluster's model leaves
+  unexplained at the frame's pixel noise (``frame_noise_var``, a chi-square excess above
+  ``EXCESS_SIGMA``) is searched again from its box with the others in place, kept where the
+  cluster's residual drops (``_restart_unexplained``, and in the boundary pass).
 """
 
 from dataclasses import dataclass
@@ -429,9 +433,86 @@ def _problem_among(img, system, boxes, i, others, est, coupling, st, u):
 #: Statuses after which a particle's diameter basins are screened again where its fit ended.
 _DOUBTFUL = ("at_bound", "poor_fit")
 
+#: Chi-square excess (standard deviations of the chi-square of a snippet's pixels) above which a
+#: clustered particle's fit does not explain its snippet at the frame's pixel noise, and it is
+#: searched again from its box with its neighbours in place.
+EXCESS_SIGMA = 5.0
 
-def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
+#: Fewest pixel pairs outside every PI for the frame's noise estimate (below: no estimate).
+_NOISE_PAIRS = 1000
+
+
+def frame_noise_var(image, boxes, margin_px=_RING_MARGIN_PX):
+    """Pixel noise variance of a frame, from the pixels no particle image reaches.
+
+    Robust (MAD) variance of the differences of horizontally neighbouring pixels, over pairs
+    outside every box disc grown to 0.75 diameters plus ``margin_px`` (a bubble's weaker glare
+    disc lies beside the box's), halved; at least the grey-level quantisation's step^2 / 12.
+    Differences remove a slowly varying background, the MAD the odd stray PI.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Frame (any intensity units).
+    boxes : sequence of Box
+        The frame's detections (pixels).
+    margin_px : float
+        Extra growth of each disc (pixels).
+
+    Returns
+    -------
+    float or None
+        Variance (intensity units squared); None where fewer than 1000 pixel pairs are free of
+        particle images, or the estimate is 0.
+
+    Examples
+    --------
+    >>> import numpy as np, ipicl
+    >>> img = 0.1 + 0.03 * np.random.default_rng(1).standard_normal((200, 200))
+    >>> round(frame_noise_var(img, [ipicl.Box(100.0, 100.0, 40.0)]) / 0.03 ** 2, 1)
+    1.0
+    """
+    img = _check_image(image)
+    rows, cols = img.shape
+    free = np.ones(img.shape, bool)
+    r = np.arange(rows, dtype=np.float64)[:, None]
+    c = np.arange(cols, dtype=np.float64)[None, :]
+    for b in boxes:
+        rad = 0.75 * b.d_px + margin_px
+        r0, r1 = max(0, int(np.floor(b.y_px - rad))), min(rows, int(np.ceil(b.y_px + rad)) + 1)
+        c0, c1 = max(0, int(np.floor(b.x_px - rad))), min(cols, int(np.ceil(b.x_px + rad)) + 1)
+        if r1 > r0 and c1 > c0:
+            free[r0:r1, c0:c1] &= (r[r0:r1] - b.y_px) ** 2 + (c[:, c0:c1] - b.x_px) ** 2 > rad ** 2
+    pairs = free[:, 1:] & free[:, :-1]
+    if int(pairs.sum()) < _NOISE_PAIRS:
+        return None
+    d = np.diff(img, axis=1)[pairs]
+    var = (1.4826 * float(np.median(np.abs(d - np.median(d))))) ** 2 / 2.0
+    values = np.unique(img[::3, ::3])
+    step = float(np.median(np.diff(values)[:64])) if values.size > 1 else 0.0
+    var = max(var, step ** 2 / 12.0)
+    return var if var > 0 else None
+
+
+def _excess(img, box, u, residual, noise_var):
+    """Chi-square excess, in its standard deviations, of a snippet's ``residual_mismatch`` over
+    pixel noise of variance ``noise_var``: about 0 for a fit that explains its snippet, large for
+    one that does not (-inf for no residual, a failed fit's)."""
+    if residual is None:
+        return -np.inf
+    r0, c0, nr, nc = snippet_window(img.shape, box, u)
+    obs = img[r0:r0 + nr, c0:c0 + nc]
+    dof = max(obs.size - 6, 1)
+    chi2 = residual * float(((obs - obs.mean()) ** 2).sum()) / noise_var
+    return (chi2 - dof) / np.sqrt(2.0 * dof)
+
+
+def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max, noise_var=None):
     """The sweeps and the joint polish of one overlap cluster.
+
+    ``noise_var``: the frame's pixel noise variance (:func:`frame_noise_var`), or None; with it,
+    a particle of a jointly polished cluster whose fit leaves a chi-square excess above
+    ``EXCESS_SIGMA`` in its snippet is searched again from its box with the others in place.
 
     Returns ``{i: (fit, estimate, coupling)}`` for the particles of ``cluster`` (estimate None
     where the particle could not be set up) and the cluster's wall time.
@@ -530,6 +611,8 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 else:
                     for kept, now in zip(saved, (est, fits, coupling)):
                         now.update(kept)
+        if noise_var is not None:
+            _restart_unexplained(img, boxes, live, st, u, noise_var, joint, est, fits, coupling, problem, adopt)
         # the couplings were refitted at the joint result
         joint.beta = [coupling[i] for i in live]
         try:
@@ -542,6 +625,44 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 fits[i].uncertainty = {k: float(np.fmax(fits[i].uncertainty.get(k, np.nan), v))
                                        for k, v in zip("xyzd", row)}
     return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
+
+
+def _restart_unexplained(img, boxes, live, st, u, noise_var, joint, est, fits, coupling, problem, adopt):
+    """Search again from its box each particle of a polished cluster whose snippet the model
+    leaves unexplained (chi-square excess above ``EXCESS_SIGMA`` at the frame's noise), the
+    others in place; the new estimates are kept where the cluster's joint residual drops.
+
+    The sweeps' first, from-the-box search of a particle ran with only the brighter ones in
+    the model, and the later ones refine from its estimate. Where PIs of similar brightness
+    overlap, a particle can settle in a wrong basin that the refinements keep (table 2, frame
+    750 at +-5 px: a 211 um bubble of a cluster of five sized 81 um, every status ``ok``; from
+    its box with its neighbours in place it is found within 2 um). Updates ``est``, ``fits``
+    and ``coupling`` in place (through ``adopt``).
+    """
+    poor = [i for i in live if _excess(img, boxes[i], u, fits[i].mismatch.get("residual"), noise_var) > EXCESS_SIGMA]
+    if not poor:
+        return
+    tr = time.perf_counter()
+    saved = [dict(est), dict(fits), dict(coupling)]
+    joint.beta = [coupling[i] for i in live]
+    f_before = joint.residual(np.array([est[i] for i in live]).ravel())
+    moved = False
+    for i in poor:
+        prob = problem(i)
+        prob.evals = fits[i].evaluations
+        fit = _solve(prob, st, time.perf_counter() - fits[i].seconds)
+        if fit.status != "failed" and abs(fit.d - est[i][3]) > 1e-6:
+            est[i], fits[i], moved = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
+            coupling[i] = prob.coupling(est[i])
+    if not moved:
+        return
+    joint.beta = [coupling[i] for i in live]
+    polished, beta, f_after = _joint_lm(joint, np.array([est[i] for i in live]), joint.beta)
+    if f_after < f_before:
+        adopt(polished, beta, tr)
+    else:
+        for kept, now in zip(saved, (est, fits, coupling)):
+            now.update(kept)
 
 
 def _intruders(shape, boxes, clusters, u, margin_px):
@@ -564,7 +685,7 @@ def _intruders(shape, boxes, clusters, u, margin_px):
     return out
 
 
-def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin_px):
+def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin_px, noise_var=None):
     """Refit each particle whose window holds part of another cluster's PI, that PI in the model.
 
     Clusters are those of touching PI discs, but a particle's snippet is a square around its
@@ -575,6 +696,10 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
     those PIs at their estimates; it is refitted from its estimate with its diameter basins
     screened again, and the refit kept where it explains the snippet better than the estimate
     does under the same model. Either way its mismatches and status are those of this model.
+    With the frame's noise variance ``noise_var``, a particle that this model still leaves
+    unexplained at the estimate (chi-square excess above ``EXCESS_SIGMA``) is also searched
+    again from its box, and the better of the two refits kept (frame 760 at +-5 px: a 250 um
+    bubble beside another cluster's PI, sized 21 um, is found within 1 um).
     Updates ``fits``, ``est`` and ``coupling`` in place.
     """
     label = {i: k for k, c in enumerate(clusters) for i in c}
@@ -592,6 +717,12 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
             continue
         prob.evals = old.evaluations
         fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
+        if noise_var is not None:
+            if _excess(img, boxes[i], u, f_old, noise_var) > EXCESS_SIGMA:
+                again = _solve(prob, st, ti - old.seconds)
+                if again.status != "failed" and (fit.status == "failed"
+                                                 or again.mismatch["residual"] < fit.mismatch["residual"]):
+                    fit = again
         if fit.status != "failed" and fit.mismatch["residual"] < f_old:
             fits[i], est[i] = fit, np.array([fit.x, fit.y, fit.z, fit.d])
         else:
@@ -602,8 +733,8 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
 _WORKER = {}
 
 
-def _init_worker(img, system, boxes, settings, u, sweeps, joint_max):
-    _WORKER.update(args=(img, system, boxes), st=FitSettings(**settings), rest=(u, sweeps, joint_max))
+def _init_worker(img, system, boxes, settings, u, sweeps, joint_max, noise_var):
+    _WORKER.update(args=(img, system, boxes), st=FitSettings(**settings), rest=(u, sweeps, joint_max, noise_var))
 
 
 def _cluster_task(cluster):
@@ -689,12 +820,13 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     margin = u + _RING_MARGIN_PX if margin_px is None else float(margin_px)
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     workers = min(int(workers), len(clusters))
+    noise_var = frame_noise_var(img, boxes, margin)
     if workers == 1:
-        solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max) for c in clusters]
+        solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max, noise_var) for c in clusters]
     else:
         # largest clusters first, so that no big one starts last while the other workers idle
         by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
-        with process_pool(workers, _init_worker, (img, system, boxes, settings, u, sweeps, joint_max)) as pool:
+        with process_pool(workers, _init_worker, (img, system, boxes, settings, u, sweeps, joint_max, noise_var)) as pool:
             futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
             solved = [futures[k].result() for k in range(len(clusters))]
     fits = [None] * len(boxes)
@@ -706,7 +838,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     timings = {"clusters": [seconds for _, seconds in solved]}
     if split and len(clusters) > 1:
         tb = time.perf_counter()
-        _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin)
+        _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin, noise_var)
         timings["boundary"] = time.perf_counter() - tb
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):

@@ -375,12 +375,12 @@ def test_intruders_are_other_clusters_discs_reaching_into_a_window():
     assert _intruders((400, 400), boxes, [[0, 1], [2]], 1.0, 5.0) == {}
 
 
-def _table2_subframe(seed, idx):
+def _table2_subframe(seed, idx, scale=1.0):
     """Frame ``seed`` of bench/table2.py at noise 0.001 with only the boxes ``idx`` (+-1 px
-    errors, the benchmark's draws): (image, system, boxes, truth of those particles)."""
+    errors, the benchmark's draws, times ``scale``): (image, system, boxes, truth of those particles)."""
     system = presets.bubble_tank()
     img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=seed, noise_var=0.001)
-    err = np.random.default_rng(seed + 1).uniform(-1, 1, (20, 3))[idx]
+    err = scale * np.random.default_rng(seed + 1).uniform(-1, 1, (20, 3))[idx]
     sub = truth[idx]
     boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2]) for b, e in zip(true_boxes(system, sub, img.shape), err)]
     return img, system, boxes, sub
@@ -408,3 +408,50 @@ def test_low_signal_particle_of_a_cluster_is_screened_again_with_its_neighbours_
     assert res.clusters == [[0, 1, 2]]
     d_err = np.abs(res.particles.d - sub.d)
     assert np.all(d_err < 4e-6), d_err * 1e6
+
+
+def test_frame_noise_var_from_the_pixels_no_particle_reaches():
+    from ipicl.frame import frame_noise_var
+
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=6, shape=(320, 320), seed=3, noise_var=0.001)
+    boxes = true_boxes(system, truth, img.shape)
+    assert frame_noise_var(img, boxes) == pytest.approx(0.001, rel=0.1)
+    # a background gradient is no noise
+    ramp = img + np.linspace(0.0, 0.5, img.shape[1])[None, :]
+    assert frame_noise_var(ramp, boxes) == pytest.approx(0.001, rel=0.1)
+    # boxes covering the frame leave no pixels to estimate from
+    assert frame_noise_var(img, [ipicl.Box(160.0, 160.0, 400.0)]) is None
+    # a noise-free quantised frame: the grey-level step's variance, not 0
+    steps = np.full((100, 100), 10.0)
+    steps[::2] = 11.0
+    assert frame_noise_var(steps, []) == pytest.approx(1 / 12)
+    assert frame_noise_var(np.full((100, 100), 3.0), []) is None
+
+
+def test_chi_square_excess_is_about_zero_at_the_truth_and_large_at_a_wrong_diameter():
+    from ipicl.frame import _excess, frame_noise_var
+
+    system = presets.bubble_tank()
+    img, truth = synth.dense_frame(system, n=1, shape=(200, 200), seed=5, noise_var=0.001)
+    (box,) = true_boxes(system, truth, img.shape)
+    prob = _Problem(img, system, box, 1.0, FitSettings())
+    p = np.r_[truth.x, truth.y, truth.z, truth.d]
+    for var in (0.001, frame_noise_var(img, [box])):
+        assert abs(_excess(img, box, 1.0, prob.p_residual(p), var)) < 4
+    wrong = p + np.array([0, 0, 0, 20e-6])
+    assert _excess(img, box, 1.0, prob.p_residual(wrong), 0.001) > 50
+    assert _excess(img, box, 1.0, None, 0.001) == -np.inf
+
+
+@pytest.mark.slow
+def test_particle_a_cluster_leaves_unexplained_is_searched_again_from_its_box():
+    """Table 2, frame 750 at +-5 px: in a cluster of five a 211 um bubble settled in the sweeps at
+    81 um with status ``ok``, the model short of explaining its snippet by a chi-square excess of
+    tens of its standard deviations; searched again from its box with the others in place, it
+    is within a few fringe periods, and so are the cluster's two other large bubbles."""
+    img, system, boxes, sub = _table2_subframe(750, [2, 6, 7, 14, 17], scale=5.0)
+    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=5.0)
+    assert res.clusters == [[0, 1, 2, 3, 4]]
+    d_err = np.abs(res.particles.d - sub.d)
+    assert np.all(d_err[[0, 2, 4]] < 3e-6), d_err * 1e6
