@@ -22,7 +22,8 @@ The paper optimises all 4N parameters of a frame at once. Here:
 * **Restarts where the model falls short.** A particle whose snippet the cluster's model leaves
   unexplained at the frame's pixel noise (``frame_noise_var``, a chi-square excess above
   ``EXCESS_SIGMA``) is searched again from its box with the others in place, kept where the
-  cluster's residual drops (``_restart_unexplained``, and in the boundary pass).
+  cluster's residual drops (``_restart_cluster``, after every cluster is solved, where the model
+  explains the frame's typical particle; and in the boundary pass).
 """
 
 from dataclasses import dataclass
@@ -154,8 +155,10 @@ class FrameFit:
     seconds : float
         Wall time of the frame.
     timings : dict
-        ``"clusters"``: wall seconds of each cluster's solve; ``"boundary"``: of the refits of
-        particles whose window holds another cluster's PI (split frames of several clusters).
+        ``"clusters"``: wall seconds of each cluster's solve; ``"restarts"``: of each cluster
+        whose unexplained particles were searched again from their boxes; ``"boundary"``: of
+        the refits of particles whose window holds another cluster's PI (split frames of
+        several clusters).
     amplitude : ndarray of shape (N,)
         Fitted field amplitude of each particle relative to the modelled one (1 unless
         ``free_amplitude``; relative to the others of its cluster; nan where it failed).
@@ -438,6 +441,9 @@ _DOUBTFUL = ("at_bound", "poor_fit")
 #: searched again from its box with its neighbours in place.
 EXCESS_SIGMA = 5.0
 
+#: Rounds of restarts over a cluster's unexplained particles before the joint check.
+_RESTART_ROUNDS = 2
+
 #: Fewest pixel pairs outside every PI for the frame's noise estimate (below: no estimate).
 _NOISE_PAIRS = 1000
 
@@ -507,12 +513,8 @@ def _excess(img, box, u, residual, noise_var):
     return (chi2 - dof) / np.sqrt(2.0 * dof)
 
 
-def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max, noise_var=None):
+def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
     """The sweeps and the joint polish of one overlap cluster.
-
-    ``noise_var``: the frame's pixel noise variance (:func:`frame_noise_var`), or None; with it,
-    a particle of a jointly polished cluster whose fit leaves a chi-square excess above
-    ``EXCESS_SIGMA`` in its snippet is searched again from its box with the others in place.
 
     Returns ``{i: (fit, estimate, coupling)}`` for the particles of ``cluster`` (estimate None
     where the particle could not be set up) and the cluster's wall time.
@@ -572,15 +574,7 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max, noise_va
         polished, beta, f_joint = _joint_branches(joint, start, joint.beta)
 
         def adopt(values, betas, t_start):
-            for k, i in enumerate(live):
-                est[i], coupling[i] = values[k], betas[k]
-            for i in live:
-                # mismatches and status at the joint result, each with the others in place
-                old = fits[i]
-                prob = problem(i)
-                prob.evals = old.evaluations
-                fits[i] = _finish(prob, st, t_start - old.seconds, old.initial, est[i], old.uncertainty)
-                coupling[i] = prob.coupling(est[i])
+            _adopt(problem, st, live, est, fits, coupling, values, betas, t_start)
 
         if f_joint < f_start:
             adopt(polished, beta, tj)
@@ -592,70 +586,46 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max, noise_va
         # residual 0.92 against the truth's 0.77)
         doubtful = [i for i in live if fits[i].status in _DOUBTFUL + ("low_signal",)]
         if doubtful:
-            tr = time.perf_counter()
-            saved = [dict(est), dict(fits), dict(coupling)]
-            joint.beta = [coupling[i] for i in live]
-            f_before = joint.residual(np.array([est[i] for i in live]).ravel())
-            moved = False
-            for i in doubtful:
-                prob, fit = rescreened(i)
-                if fit.status != "failed" and abs(fit.d - est[i][3]) > 1e-6:
-                    est[i], fits[i], moved = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
-                    coupling[i] = prob.coupling(est[i])
-            if moved:
-                # the re-screened particles chose their branch in their own refit: no hops here
-                joint.beta = [coupling[i] for i in live]
-                polished, beta, f_after = _joint_lm(joint, np.array([est[i] for i in live]), joint.beta)
-                if f_after < f_before:
-                    adopt(polished, beta, tr)
-                else:
-                    for kept, now in zip(saved, (est, fits, coupling)):
-                        now.update(kept)
-        if noise_var is not None:
-            _restart_unexplained(img, boxes, live, st, u, noise_var, joint, est, fits, coupling, problem, adopt)
-        # the couplings were refitted at the joint result
-        joint.beta = [coupling[i] for i in live]
-        try:
-            spread = _joint_spread(joint, np.array([est[i] for i in live], dtype=float))
-        except np.linalg.LinAlgError:
-            spread = None
-        if spread is not None:
-            for i, row in zip(live, spread):
-                # the larger of the two: the one-at-a-time estimate carries the fringe-branch spread
-                fits[i].uncertainty = {k: float(np.fmax(fits[i].uncertainty.get(k, np.nan), v))
-                                       for k, v in zip("xyzd", row)}
+            _keep_if_lower(joint, live, est, fits, coupling, adopt, rescreened, doubtful)
+        _joint_uncertainty(joint, live, est, fits, coupling)
     return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
 
 
-def _restart_unexplained(img, boxes, live, st, u, noise_var, joint, est, fits, coupling, problem, adopt):
-    """Search again from its box each particle of a polished cluster whose snippet the model
-    leaves unexplained (chi-square excess above ``EXCESS_SIGMA`` at the frame's noise), the
-    others in place; the new estimates are kept where the cluster's joint residual drops.
+def _adopt(problem, st, live, est, fits, coupling, values, betas, t_start):
+    """Take a joint fit's estimates and couplings, and each particle's mismatches and status at
+    them with the others in place (``problem(i)``). Updates ``est``, ``fits``, ``coupling``."""
+    for k, i in enumerate(live):
+        est[i], coupling[i] = values[k], betas[k]
+    for i in live:
+        old = fits[i]
+        prob = problem(i)
+        prob.evals = old.evaluations
+        fits[i] = _finish(prob, st, t_start - old.seconds, old.initial, est[i], old.uncertainty)
+        coupling[i] = prob.coupling(est[i])
 
-    The sweeps' first, from-the-box search of a particle ran with only the brighter ones in
-    the model, and the later ones refine from its estimate. Where PIs of similar brightness
-    overlap, a particle can settle in a wrong basin that the refinements keep (table 2, frame
-    750 at +-5 px: a 211 um bubble of a cluster of five sized 81 um, every status ``ok``; from
-    its box with its neighbours in place it is found within 2 um). Updates ``est``, ``fits``
-    and ``coupling`` in place (through ``adopt``).
-    """
-    poor = [i for i in live if _excess(img, boxes[i], u, fits[i].mismatch.get("residual"), noise_var) > EXCESS_SIGMA]
-    if not poor:
-        return
+
+def _keep_if_lower(joint, live, est, fits, coupling, adopt, refit, members, rounds=1):
+    """Refit ``members`` in turn (``refit(i)`` -> (problem, fit)), for up to ``rounds`` rounds
+    while any diameter moves; then one joint LM fit from the moved estimates, kept (``adopt``)
+    where the cluster's residual drops, everything restored otherwise."""
     tr = time.perf_counter()
     saved = [dict(est), dict(fits), dict(coupling)]
     joint.beta = [coupling[i] for i in live]
     f_before = joint.residual(np.array([est[i] for i in live]).ravel())
     moved = False
-    for i in poor:
-        prob = problem(i)
-        prob.evals = fits[i].evaluations
-        fit = _solve(prob, st, time.perf_counter() - fits[i].seconds)
-        if fit.status != "failed" and abs(fit.d - est[i][3]) > 1e-6:
-            est[i], fits[i], moved = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
-            coupling[i] = prob.coupling(est[i])
+    for _ in range(rounds):
+        moved_now = False
+        for i in members:
+            prob, fit = refit(i)
+            if fit.status != "failed" and abs(fit.d - est[i][3]) > 1e-6:
+                est[i], fits[i], moved_now = np.array([fit.x, fit.y, fit.z, fit.d]), fit, True
+                coupling[i] = prob.coupling(est[i])
+        moved = moved or moved_now
+        if not moved_now:
+            break
     if not moved:
         return
+    # the refitted particles chose their branch in their own refit: no hops here
     joint.beta = [coupling[i] for i in live]
     polished, beta, f_after = _joint_lm(joint, np.array([est[i] for i in live]), joint.beta)
     if f_after < f_before:
@@ -663,6 +633,60 @@ def _restart_unexplained(img, boxes, live, st, u, noise_var, joint, est, fits, c
     else:
         for kept, now in zip(saved, (est, fits, coupling)):
             now.update(kept)
+
+
+def _joint_uncertainty(joint, live, est, fits, coupling):
+    """Widen each particle's uncertainty to its joint Gauss-Newton spread (``_joint_spread``)."""
+    # the couplings were refitted at the joint result
+    joint.beta = [coupling[i] for i in live]
+    try:
+        spread = _joint_spread(joint, np.array([est[i] for i in live], dtype=float))
+    except np.linalg.LinAlgError:
+        return
+    for i, row in zip(live, spread):
+        # the larger of the two: the one-at-a-time estimate carries the fringe-branch spread
+        fits[i].uncertainty = {k: float(np.fmax(fits[i].uncertainty.get(k, np.nan), v))
+                               for k, v in zip("xyzd", row)}
+
+
+def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, noise_var):
+    """Search again from its box each particle of a jointly polished cluster whose snippet the
+    model leaves unexplained (chi-square excess above ``EXCESS_SIGMA`` at the pixel noise
+    variance ``noise_var``), the others in place; kept where the cluster's joint residual drops.
+
+    ``fits``, ``est``, ``coupling``: the cluster's particles' results (dicts by particle).
+    The sweeps' first, from-the-box search of a particle ran with only the brighter ones in
+    the model, and the later ones refine from its estimate. Where PIs of similar brightness
+    overlap, a particle can settle in a wrong basin that the refinements keep (table 2, frame
+    750 at +-5 px: a 211 um bubble of a cluster of five sized 81 um, every status ``ok``; from
+    its box with its neighbours in place it is found within 2 um). A second round follows where
+    the first moved any: its restarts ran with the later ones still wrong (frame 700 at +-5 px,
+    a cluster of three mutually wrong bubbles: found after two rounds, not one).
+
+    Returns ``{i: (fit, estimate, coupling)}`` and the wall time, as :func:`_fit_cluster`.
+    """
+    tc = time.perf_counter()
+    fits, est, coupling = dict(fits), dict(est), dict(coupling)
+    live = [i for i in cluster if est.get(i) is not None and fits[i].status != "failed"]
+
+    def problem(i):
+        return _problem_among(img, system, boxes, i, [j for j in cluster if j != i and est.get(j) is not None],
+                              est, coupling, st, u)
+
+    def restarted(i):
+        prob = problem(i)
+        prob.evals = fits[i].evaluations
+        return prob, _solve(prob, st, time.perf_counter() - fits[i].seconds)
+
+    def adopt(values, betas, t_start):
+        _adopt(problem, st, live, est, fits, coupling, values, betas, t_start)
+
+    poor = [i for i in live if _excess(img, boxes[i], u, fits[i].mismatch.get("residual"), noise_var) > EXCESS_SIGMA]
+    if poor:
+        joint = _Joint(img, system, boxes, live, coupling, st, u)
+        _keep_if_lower(joint, live, est, fits, coupling, adopt, restarted, poor, rounds=_RESTART_ROUNDS)
+        _joint_uncertainty(joint, live, est, fits, coupling)
+    return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
 
 
 def _intruders(shape, boxes, clusters, u, margin_px):
@@ -733,8 +757,8 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
 _WORKER = {}
 
 
-def _init_worker(img, system, boxes, settings, u, sweeps, joint_max, noise_var):
-    _WORKER.update(args=(img, system, boxes), st=FitSettings(**settings), rest=(u, sweeps, joint_max, noise_var))
+def _init_worker(img, system, boxes, settings, u, sweeps, joint_max):
+    _WORKER.update(args=(img, system, boxes), st=FitSettings(**settings), rest=(u, sweeps, joint_max))
 
 
 def _cluster_task(cluster):
@@ -742,9 +766,27 @@ def _cluster_task(cluster):
     return _fit_cluster(*w["args"], cluster, w["st"], *w["rest"])
 
 
+def _restart_task(cluster, fits, est, coupling, noise_var):
+    w = _WORKER
+    return _restart_cluster(*w["args"], cluster, fits, est, coupling, w["st"], w["rest"][0], noise_var)
+
+
+def _model_explains(img, boxes, u, fits, noise_var):
+    """Whether the frame's model explains its typical particle at the pixel noise: the median
+    chi-square excess of the fitted particles' snippets below ``EXCESS_SIGMA``.
+
+    Where it does not (real frames: the model's aperture, phases and brightness are not the
+    camera's), every clustered particle would be restarted, for nothing: on the fj_ipi frames
+    the fits took 50 % longer with the same results (``bench/real_frames.py``).
+    """
+    values = [_excess(img, boxes[i], u, f.mismatch.get("residual"), noise_var) for i, f in enumerate(fits)
+              if f.status != "failed" and "residual" in f.mismatch]
+    return bool(values) and float(np.median(values)) < EXCESS_SIGMA
+
+
 @one_blas_thread
 def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=True, margin_px=None,
-              joint_max=8, workers=1, **settings):
+              joint_max=8, workers=1, restarts=True, noise_var=None, **settings):
     """Fit every particle of a frame, overlapping particles together.
 
     Parameters
@@ -780,6 +822,18 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         running frames in parallel (``ipicl fit``, :func:`ipicl.fit_frames`) keeps more cores busy;
         this is for the wall time of one frame. As with any spawned process pool, a script that
         calls this must keep its main code under ``if __name__ == "__main__":``.
+    restarts : bool
+        Search a particle again from its box, with the others in place, where the model of its
+        cluster leaves its snippet unexplained at the pixel noise (chi-square excess above
+        ``EXCESS_SIGMA`` of its standard deviations); kept where the cluster's residual drops.
+        This runs once every cluster is solved, and only where the model explains the frame's
+        typical particle (median excess below ``EXCESS_SIGMA``; not the case on real frames,
+        whose optics the model approximates).
+    noise_var : float, optional
+        Pixel noise variance of ``image`` (intensity units squared) for that test; default:
+        estimated from the pixels no box reaches (:func:`frame_noise_var`; no restarts where
+        too few are left). An overestimate hides unexplained particles: with PIs the boxes
+        miss, pass the camera's own value.
     **settings
         Fields of :class:`ipicl.fit.FitSettings`.
 
@@ -820,22 +874,58 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     margin = u + _RING_MARGIN_PX if margin_px is None else float(margin_px)
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     workers = min(int(workers), len(clusters))
-    noise_var = frame_noise_var(img, boxes, margin)
-    if workers == 1:
-        solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max, noise_var) for c in clusters]
+    if noise_var is not None and not (isinstance(noise_var, (int, float)) and not isinstance(noise_var, bool)
+                                      and np.isfinite(noise_var) and noise_var > 0):
+        raise ValueError(f"noise_var must be a finite number > 0 (intensity units squared), got {noise_var!r}")
+    if not restarts:
+        noise_var = None
+    elif noise_var is None:
+        noise_var = frame_noise_var(img, boxes, margin)
     else:
-        # largest clusters first, so that no big one starts last while the other workers idle
-        by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
-        with process_pool(workers, _init_worker, (img, system, boxes, settings, u, sweeps, joint_max, noise_var)) as pool:
-            futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
-            solved = [futures[k].result() for k in range(len(clusters))]
+        noise_var = float(noise_var)
     fits = [None] * len(boxes)
     est = [None] * len(boxes)
     coupling = np.ones(len(boxes), complex)
-    for per_particle, _ in solved:
-        for i, (fit, e, beta) in per_particle.items():
-            fits[i], est[i], coupling[i] = fit, e, beta
-    timings = {"clusters": [seconds for _, seconds in solved]}
+
+    def take(solved):
+        for per_particle, _ in solved:
+            for i, (fit, e, beta) in per_particle.items():
+                fits[i], est[i], coupling[i] = fit, e, beta
+
+    def to_restart():
+        """Jointly polished clusters holding a particle the model leaves unexplained."""
+        if noise_var is None or not st.polish or not _model_explains(img, boxes, u, fits, noise_var):
+            return []
+        out = []
+        for c in clusters:
+            live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
+            if 2 <= len(live) <= joint_max and any(
+                    _excess(img, boxes[i], u, fits[i].mismatch.get("residual"), noise_var) > EXCESS_SIGMA
+                    for i in live):
+                out.append(c)
+        return out
+
+    def args(c):
+        return ({i: fits[i] for i in c}, {i: est[i] for i in c}, {i: coupling[i] for i in c})
+
+    if workers == 1:
+        solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max) for c in clusters]
+        take(solved)
+        again = to_restart()
+        restarted = [_restart_cluster(img, system, boxes, c, *args(c), st, u, noise_var) for c in again]
+    else:
+        # largest clusters first, so that no big one starts last while the other workers idle
+        by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
+        with process_pool(workers, _init_worker, (img, system, boxes, settings, u, sweeps, joint_max)) as pool:
+            futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
+            solved = [futures[k].result() for k in range(len(clusters))]
+            take(solved)
+            again = to_restart()
+            restarted = [f.result() for f in [pool.submit(_restart_task, c, *args(c), noise_var) for c in again]]
+    take(restarted)
+    timings = {"clusters": [seconds for _, seconds in solved], "restarts": [seconds for _, seconds in restarted]}
+    if noise_var is not None and not _model_explains(img, boxes, u, fits, noise_var):
+        noise_var = None
     if split and len(clusters) > 1:
         tb = time.perf_counter()
         _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin, noise_var)

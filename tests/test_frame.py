@@ -139,6 +139,14 @@ def test_clusters_in_worker_processes_give_the_same_answer():
     assert len(pooled.timings["clusters"]) == 2
 
 
+@pytest.mark.parametrize("noise_var", [0.0, -1e-3, np.nan, np.inf, "0.001", True])
+def test_bad_noise_var(noise_var):
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    with pytest.raises(ValueError, match="noise_var must be a finite number > 0"):
+        ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], noise_var=noise_var)
+
+
 @pytest.mark.parametrize("workers", [0, 1.5, True, "2"])
 def test_bad_workers(workers):
     system = presets.bubble_tank()
@@ -443,6 +451,19 @@ def test_chi_square_excess_is_about_zero_at_the_truth_and_large_at_a_wrong_diame
     assert _excess(img, box, 1.0, prob.p_residual(wrong), 0.001) > 50
     assert _excess(img, box, 1.0, None, 0.001) == -np.inf
 
+    # the restarts' gate: the frame's typical particle explained at the pixel noise
+    from ipicl.fit import ParticleFit
+    from ipicl.frame import _model_explains
+
+    def fitted(q, status="ok"):
+        return ParticleFit(*q, status, {}, dict(residual=prob.p_residual(q)), 1, 0.0, {})
+
+    assert _model_explains(img, [box], 1.0, [fitted(p)], 0.001)
+    assert not _model_explains(img, [box], 1.0, [fitted(wrong)], 0.001)
+    # a model that explains nothing (a wrong optics: every particle unexplained) is no gate
+    assert not _model_explains(img, [box] * 3, 1.0, [fitted(p), fitted(wrong), fitted(wrong)], 0.001)
+    assert not _model_explains(img, [box], 1.0, [fitted(p, "failed")], 0.001)
+
 
 @pytest.mark.slow
 def test_particle_a_cluster_leaves_unexplained_is_searched_again_from_its_box():
@@ -450,8 +471,28 @@ def test_particle_a_cluster_leaves_unexplained_is_searched_again_from_its_box():
     81 um with status ``ok``, the model short of explaining its snippet by a chi-square excess of
     tens of its standard deviations; searched again from its box with the others in place, it
     is within a few fringe periods, and so are the cluster's two other large bubbles."""
-    img, system, boxes, sub = _table2_subframe(750, [2, 6, 7, 14, 17], scale=5.0)
+    # with five isolated particles of the frame, which the model explains: the restarts run
+    # only where the model explains the frame's typical particle
+    img, system, boxes, sub = _table2_subframe(750, [2, 6, 7, 14, 17, 3, 4, 5, 11, 18], scale=5.0)
     res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=5.0)
-    assert res.clusters == [[0, 1, 2, 3, 4]]
+    assert [0, 1, 2, 3, 4] in res.clusters and len(res.timings["restarts"]) == 1
     d_err = np.abs(res.particles.d - sub.d)
     assert np.all(d_err[[0, 2, 4]] < 3e-6), d_err * 1e6
+    # a cluster alone is no evidence that the model explains the frame: no restarts then
+    alone = ipicl.fit_frame(img, system, boxes[:5], box_uncertainty_px=5.0)
+    assert alone.timings["restarts"] == []
+
+
+@pytest.mark.slow
+def test_restarts_run_a_second_round_with_the_first_ones_in_place():
+    """Table 2, frame 700 at +-5 px: three bubbles of 46.2, 42.8 and 61.1 um, each overlapping
+    the others (IoA 0.3-0.95), end the sweeps and the joint polish at about 105, 62 and 164 um.
+    Restarted from their boxes one after the other, the first ones run with the later ones still
+    wrong (62.5, 37.9, 62.9 um); a second round, with those in place, finds all three."""
+    # the whole frame: with a few of its boxes the isolated ones' windows hold unboxed PIs, and
+    # the model explains too few particles for the restarts' gate
+    img, system, boxes, sub = _table2_subframe(700, list(range(20)), scale=5.0)
+    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=5.0, workers=2)
+    assert [1, 14, 15] in res.clusters
+    d_err = np.abs(res.particles.d - sub.d)
+    assert np.all(d_err[[1, 14, 15]] < 3e-6), d_err * 1e6
