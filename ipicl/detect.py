@@ -49,6 +49,7 @@ from scipy import fft as sp_fft
 from scipy import ndimage as ndi
 from scipy import special
 
+from ._noise import difference_noise, quantisation_step
 from .box import Box
 from .frames_io import _check_angle
 
@@ -170,14 +171,6 @@ def _block_median(a, block):
     cols = (np.arange(n) + 0.5) / block - 0.5
     return ndi.map_coordinates(med, np.meshgrid(rows, cols, indexing="ij", sparse=False),
                                order=1, mode="nearest").astype(np.float32)
-
-
-def _quantisation_step(img):
-    """Smallest grey-level step the frame can represent (0 for continuous-valued frames)."""
-    values = np.unique(img[::3, ::3])
-    if values.size < 2:
-        return 0.0
-    return float(np.median(np.diff(values)[:64]))
 
 
 def _edge_field(img, fill_px, sigma, floor, presmooth=False):
@@ -527,7 +520,7 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     if not (isinstance(roll, str) and roll == "auto"):
         roll = _check_angle(roll, "roll")
 
-    q = _quantisation_step(img)
+    q = quantisation_step(img)
     span = float(np.ptp(img))
     if span == 0.0:
         return []
@@ -538,7 +531,7 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         return max(q / math.sqrt(12.0), 1e-6 * span) / (math.sqrt(8.0 * math.pi) * sigma ** 2)
 
     # Pixel noise well above the grey-level quantisation: smooth before the closing.
-    noise = max(_pixel_noise(img), q / math.sqrt(12.0))
+    noise = max(difference_noise(img), q / math.sqrt(12.0))
     noisy = noise > _NOISY * max(q / math.sqrt(12.0), 1e-6 * span)
     r0 = None
     # A depth range given through the system is the size prior: PIs may have any radius in
@@ -783,12 +776,6 @@ def _fringe_anisotropy(grad, box, across):
     along = np.array([-across[1], across[0]])
     e_across, e_along = across @ t @ across, along @ t @ along
     return float((e_across - e_along) / max(e_across + e_along, 1e-12))
-
-
-def _pixel_noise(img):
-    """Robust standard deviation of the pixel noise, from differences of neighbouring pixels."""
-    d = np.diff(img, axis=1).ravel()
-    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
 
 
 def _step_z(img, box, noise, sectors=16):

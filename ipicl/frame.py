@@ -26,12 +26,14 @@ The paper optimises all 4N parameters of a frame at once. Here:
   explains the frame's typical particle; and in the boundary pass).
 """
 
+import contextlib
 from dataclasses import dataclass
 import time
 
 import numpy as np
 
 from . import mismatch
+from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
                   _solve, _gauss_newton_covariance, piston_phase, snippet_window)
@@ -454,7 +456,8 @@ def frame_noise_var(image, boxes, margin_px=_RING_MARGIN_PX):
     Robust (MAD) variance of the differences of horizontally neighbouring pixels, over pairs
     outside every box disc grown to 0.75 diameters plus ``margin_px`` (a bubble's weaker glare
     disc lies beside the box's), halved; at least the grey-level quantisation's step^2 / 12.
-    Differences remove a slowly varying background, the MAD the odd stray PI.
+    Differences remove a slowly varying background, the MAD the odd stray PI (the estimate of
+    :mod:`ipicl.detect`, there over the whole frame).
 
     Parameters
     ----------
@@ -492,11 +495,7 @@ def frame_noise_var(image, boxes, margin_px=_RING_MARGIN_PX):
     pairs = free[:, 1:] & free[:, :-1]
     if int(pairs.sum()) < _NOISE_PAIRS:
         return None
-    d = np.diff(img, axis=1)[pairs]
-    var = (1.4826 * float(np.median(np.abs(d - np.median(d))))) ** 2 / 2.0
-    values = np.unique(img[::3, ::3])
-    step = float(np.median(np.diff(values)[:64])) if values.size > 1 else 0.0
-    var = max(var, step ** 2 / 12.0)
+    var = max(difference_noise(img, pairs) ** 2, quantisation_step(img) ** 2 / 12.0)
     return var if var > 0 else None
 
 
@@ -649,10 +648,10 @@ def _joint_uncertainty(joint, live, est, fits, coupling):
                                for k, v in zip("xyzd", row)}
 
 
-def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, noise_var):
-    """Search again from its box each particle of a jointly polished cluster whose snippet the
-    model leaves unexplained (chi-square excess above ``EXCESS_SIGMA`` at the pixel noise
-    variance ``noise_var``), the others in place; kept where the cluster's joint residual drops.
+def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, poor):
+    """Search again from its box each particle ``poor`` of a jointly polished cluster, those
+    whose snippet the model leaves unexplained (chi-square excess above ``EXCESS_SIGMA``), the
+    others in place; kept where the cluster's joint residual drops.
 
     ``fits``, ``est``, ``coupling``: the cluster's particles' results (dicts by particle).
     The sweeps' first, from-the-box search of a particle ran with only the brighter ones in
@@ -681,11 +680,9 @@ def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, no
     def adopt(values, betas, t_start):
         _adopt(problem, st, live, est, fits, coupling, values, betas, t_start)
 
-    poor = [i for i in live if _excess(img, boxes[i], u, fits[i].mismatch.get("residual"), noise_var) > EXCESS_SIGMA]
-    if poor:
-        joint = _Joint(img, system, boxes, live, coupling, st, u)
-        _keep_if_lower(joint, live, est, fits, coupling, adopt, restarted, poor, rounds=_RESTART_ROUNDS)
-        _joint_uncertainty(joint, live, est, fits, coupling)
+    joint = _Joint(img, system, boxes, live, coupling, st, u)
+    _keep_if_lower(joint, live, est, fits, coupling, adopt, restarted, poor, rounds=_RESTART_ROUNDS)
+    _joint_uncertainty(joint, live, est, fits, coupling)
     return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
 
 
@@ -722,8 +719,8 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
     does under the same model. Either way its mismatches and status are those of this model.
     With the frame's noise variance ``noise_var``, a particle that this model still leaves
     unexplained at the estimate (chi-square excess above ``EXCESS_SIGMA``) is also searched
-    again from its box, and the better of the two refits kept (frame 760 at +-5 px: a 250 um
-    bubble beside another cluster's PI, sized 21 um, is found within 1 um).
+    again from its box, and the better of the two refits kept (table 2, frame 760 at +-5 px: a
+    250 um bubble beside another cluster's PI, sized 31 um, then 1.1 um off).
     Updates ``fits``, ``est`` and ``coupling`` in place.
     """
     label = {i: k for k, c in enumerate(clusters) for i in c}
@@ -741,12 +738,11 @@ def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, mar
             continue
         prob.evals = old.evaluations
         fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
-        if noise_var is not None:
-            if _excess(img, boxes[i], u, f_old, noise_var) > EXCESS_SIGMA:
-                again = _solve(prob, st, ti - old.seconds)
-                if again.status != "failed" and (fit.status == "failed"
-                                                 or again.mismatch["residual"] < fit.mismatch["residual"]):
-                    fit = again
+        if noise_var is not None and _excess(img, boxes[i], u, f_old, noise_var) > EXCESS_SIGMA:
+            again = _solve(prob, st, ti - old.seconds)
+            if again.status != "failed" and (fit.status == "failed"
+                                             or again.mismatch["residual"] < fit.mismatch["residual"]):
+                fit = again
         if fit.status != "failed" and fit.mismatch["residual"] < f_old:
             fits[i], est[i] = fit, np.array([fit.x, fit.y, fit.z, fit.d])
         else:
@@ -766,22 +762,33 @@ def _cluster_task(cluster):
     return _fit_cluster(*w["args"], cluster, w["st"], *w["rest"])
 
 
-def _restart_task(cluster, fits, est, coupling, noise_var):
+def _restart_task(cluster, fits, est, coupling, poor):
     w = _WORKER
-    return _restart_cluster(*w["args"], cluster, fits, est, coupling, w["st"], w["rest"][0], noise_var)
+    return _restart_cluster(*w["args"], cluster, fits, est, coupling, w["st"], w["rest"][0], poor)
 
 
-def _model_explains(img, boxes, u, fits, noise_var):
-    """Whether the frame's model explains its typical particle at the pixel noise: the median
-    chi-square excess of the fitted particles' snippets below ``EXCESS_SIGMA``.
+def _excesses(img, boxes, u, fits, noise_var):
+    """Chi-square excess (:func:`_excess`) of each particle's snippet, (N,); nan where the fit
+    failed or has no residual."""
+    return np.array([_excess(img, boxes[i], u, f.mismatch["residual"], noise_var)
+                     if f.status != "failed" and "residual" in f.mismatch else np.nan for i, f in enumerate(fits)])
+
+
+def _typical_explained(excess):
+    """Whether the frame's model explains its typical particle at the pixel noise: the median of
+    the fitted particles' chi-square excesses (N,) below ``EXCESS_SIGMA``.
 
     Where it does not (real frames: the model's aperture, phases and brightness are not the
     camera's), every clustered particle would be restarted, for nothing: on the fj_ipi frames
     the fits took 50 % longer with the same results (``bench/real_frames.py``).
     """
-    values = [_excess(img, boxes[i], u, f.mismatch.get("residual"), noise_var) for i, f in enumerate(fits)
-              if f.status != "failed" and "residual" in f.mismatch]
-    return bool(values) and float(np.median(values)) < EXCESS_SIGMA
+    values = excess[np.isfinite(excess)]
+    return bool(values.size) and float(np.median(values)) < EXCESS_SIGMA
+
+
+def _model_explains(img, boxes, u, fits, noise_var):
+    """:func:`_typical_explained` of the fits ``fits`` (N,) of the particles in ``boxes``."""
+    return _typical_explained(_excesses(img, boxes, u, fits, noise_var))
 
 
 @one_blas_thread
@@ -892,39 +899,44 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             for i, (fit, e, beta) in per_particle.items():
                 fits[i], est[i], coupling[i] = fit, e, beta
 
-    def to_restart():
-        """Jointly polished clusters holding a particle the model leaves unexplained."""
-        if noise_var is None or not st.polish or not _model_explains(img, boxes, u, fits, noise_var):
-            return []
+    def to_restart(excess):
+        """(cluster, its unexplained particles) of each jointly polished cluster that has any."""
         out = []
         for c in clusters:
             live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
-            if 2 <= len(live) <= joint_max and any(
-                    _excess(img, boxes[i], u, fits[i].mismatch.get("residual"), noise_var) > EXCESS_SIGMA
-                    for i in live):
-                out.append(c)
+            poor = [i for i in live if excess[i] > EXCESS_SIGMA]
+            if st.polish and 2 <= len(live) <= joint_max and poor:
+                out.append((c, poor))
         return out
 
     def args(c):
-        return ({i: fits[i] for i in c}, {i: est[i] for i in c}, {i: coupling[i] for i in c})
+        return c, {i: fits[i] for i in c}, {i: est[i] for i in c}, {i: coupling[i] for i in c}
 
-    if workers == 1:
-        solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max) for c in clusters]
-        take(solved)
-        again = to_restart()
-        restarted = [_restart_cluster(img, system, boxes, c, *args(c), st, u, noise_var) for c in again]
-    else:
-        # largest clusters first, so that no big one starts last while the other workers idle
-        by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
-        with process_pool(workers, _init_worker, (img, system, boxes, settings, u, sweeps, joint_max)) as pool:
+    pool = None
+    with contextlib.ExitStack() as stack:
+        if workers == 1:
+            solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max) for c in clusters]
+        else:
+            pool = stack.enter_context(process_pool(workers, _init_worker,
+                                                    (img, system, boxes, settings, u, sweeps, joint_max)))
+            # largest clusters first, so that no big one starts last while the other workers idle
+            by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
             futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
             solved = [futures[k].result() for k in range(len(clusters))]
-            take(solved)
-            again = to_restart()
-            restarted = [f.result() for f in [pool.submit(_restart_task, c, *args(c), noise_var) for c in again]]
+        take(solved)
+        excess = None if noise_var is None else _excesses(img, boxes, u, fits, noise_var)
+        explained = excess is not None and _typical_explained(excess)
+        todo = to_restart(excess) if explained else []
+        if pool is None:
+            restarted = [_restart_cluster(img, system, boxes, *args(c), st, u, poor) for c, poor in todo]
+        else:
+            restarted = [f.result() for f in [pool.submit(_restart_task, *args(c), poor) for c, poor in todo]]
     take(restarted)
     timings = {"clusters": [seconds for _, seconds in solved], "restarts": [seconds for _, seconds in restarted]}
-    if noise_var is not None and not _model_explains(img, boxes, u, fits, noise_var):
+    if restarted:
+        # the boundary pass's restarts take the same gate, at the fits as they now are
+        explained = _model_explains(img, boxes, u, fits, noise_var)
+    if not explained:
         noise_var = None
     if split and len(clusters) > 1:
         tb = time.perf_counter()
