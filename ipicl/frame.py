@@ -884,6 +884,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     if noise_var is not None and not (isinstance(noise_var, (int, float)) and not isinstance(noise_var, bool)
                                       and np.isfinite(noise_var) and noise_var > 0):
         raise ValueError(f"noise_var must be a finite number > 0 (intensity units squared), got {noise_var!r}")
+    if not isinstance(restarts, (bool, np.bool_)):
+        raise ValueError(f"restarts must be True or False, got {restarts!r}")
     if not restarts:
         noise_var = None
     elif noise_var is None:

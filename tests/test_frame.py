@@ -147,6 +147,14 @@ def test_bad_noise_var(noise_var):
         ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], noise_var=noise_var)
 
 
+@pytest.mark.parametrize("restarts", [0, 1, "yes", None])
+def test_bad_restarts(restarts):
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    with pytest.raises(ValueError, match="restarts must be True or False"):
+        ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], restarts=restarts)
+
+
 @pytest.mark.parametrize("workers", [0, 1.5, True, "2"])
 def test_bad_workers(workers):
     system = presets.bubble_tank()
