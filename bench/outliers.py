@@ -23,6 +23,7 @@ import argparse
 import csv
 import datetime
 import os
+import platform
 import sys
 from pathlib import Path
 
@@ -95,6 +96,7 @@ def main():
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"- command: `{_host.command('outliers.py', sys.argv[1:])}`",
+        f"- host: {platform.machine()}, {_host.cpu_name()}, {os.cpu_count()} cores; forward model: numpy float64",
         f"- {len(found)} particles with |d error| > 10 um in {len(frames)} frames; the likelihood of each at its "
         "truth and at its fit, every other particle at its truth (see the script's docstring)",
         f"- noise-limited (delta chi2 > 0, the data prefer the fit): **{len(limited)} of {len(found)}**; "
