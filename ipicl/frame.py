@@ -22,12 +22,18 @@ The paper optimises all 4N parameters of a frame at once. Here:
 * **Restarts where the model falls short.** A particle whose snippet the cluster's model leaves
   unexplained at the frame's pixel noise (``frame_noise_var``, a chi-square excess above
   ``EXCESS_SIGMA``) is searched again from its box with the others in place, kept where the
-  cluster's residual drops (``_restart_cluster``, after every cluster is solved, where the model
-  explains the frame's typical particle; and in the boundary pass).
+  cluster's residual drops (``_restart_cluster``, where the model explains the frame's typical
+  particle; and in the boundary pass).
+* **Scheduling.** Clusters run largest first on the worker processes; a solved cluster's
+  restarts start as soon as the frame's gate for them is decided, ahead of the clusters not yet
+  started, and the boundary pass's refits run side by side where neither holds the other in its
+  background. Every task depends only on what it is given, so the result is that of one process.
 """
 
+import concurrent.futures
 import contextlib
 from dataclasses import dataclass
+import functools
 import time
 
 import numpy as np
@@ -706,48 +712,79 @@ def _intruders(shape, boxes, clusters, u, margin_px):
     return out
 
 
-def _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin_px, noise_var=None):
+def _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin_px, submit, workers=1):
     """Refit each particle whose window holds part of another cluster's PI, that PI in the model.
 
     Clusters are those of touching PI discs, but a particle's snippet is a square around its
     disc (plus the box uncertainty), and its corners can hold the rim of a PI of another
     cluster. Solved apart, that PI is unexplained signal in the snippet: a dim particle was
     sized from it (table 2, frame 760: a 22.7 um bubble whose window held the edge of a bright
-    PI sized 132 um, its significance 0). Here the particle's background holds its cluster and
-    those PIs at their estimates; it is refitted from its estimate with its diameter basins
-    screened again, and the refit kept where it explains the snippet better than the estimate
-    does under the same model. Either way its mismatches and status are those of this model.
+    PI sized 132 um, its significance 0). Each such particle is refitted
+    (:func:`_boundary_refit`) in turn, by particle index, with its cluster and those PIs at
+    their estimates in its background.
+
+    ``submit(i, others, est, coupling, fit)`` starts the refit of particle i (the estimates and
+    couplings of ``others`` by particle, and its fit) and returns a future of its result; up to
+    ``workers`` run at once. A refit waits only for the earlier ones that it or they hold in
+    the background, so the result is that of refitting one at a time. Updates ``fits``, ``est``
+    and ``coupling`` in place.
+    """
+    label = {i: k for k, c in enumerate(clusters) for i in c}
+    near = {i: [j for j in clusters[label[i]] + extra if j != i]
+            for i, extra in _intruders(img.shape, boxes, clusters, u, margin_px).items()}
+    order = list(near)
+    waits = {j: {i for i in order[:n] if i in near[j] or j in near[i]} for n, j in enumerate(order)}
+    done, running = set(), {}
+    while order or running:
+        for j in [j for j in order if waits[j] <= done][:max(workers - len(running), 0)]:
+            order.remove(j)
+            if est[j] is None or fits[j].status == "failed":
+                done.add(j)
+                continue
+            others = [k for k in near[j] if est[k] is not None and fits[k].status != "failed"]
+            running[submit(j, others, {k: est[k] for k in others + [j]}, {k: coupling[k] for k in others},
+                           fits[j])] = j
+        if not running:
+            continue
+        for job in concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)[0]:
+            j = running.pop(job)
+            done.add(j)
+            if job.result() is not None:
+                fits[j], est[j], coupling[j] = job.result()
+
+
+def _boundary_refit(img, system, boxes, i, others, est, coupling, old, st, u, noise_var=None):
+    """Particle i refitted from its estimate with ``others`` in its background at their
+    estimates, its diameter basins screened again; kept where it explains the snippet better
+    than the estimate does under the same model. Either way its mismatches and status are
+    those of this model (:func:`_boundary_pass`).
+
     With the frame's noise variance ``noise_var``, a particle that this model still leaves
     unexplained at the estimate (chi-square excess above ``EXCESS_SIGMA``) is also searched
     again from its box, and the better of the two refits kept (table 2, frame 760 at +-5 px: a
     250 um bubble beside another cluster's PI, sized 31 um, then 1.1 um off).
-    Updates ``fits``, ``est`` and ``coupling`` in place.
+
+    Returns (fit, estimate, coupling), or None where the problem cannot be set up.
     """
-    label = {i: k for k, c in enumerate(clusters) for i in c}
-    for i, extra in _intruders(img.shape, boxes, clusters, u, margin_px).items():
-        if est[i] is None or fits[i].status == "failed":
-            continue
-        others = [j for j in clusters[label[i]] + extra
-                  if j != i and est[j] is not None and fits[j].status != "failed"]
-        ti = time.perf_counter()
-        old = fits[i]
-        try:
-            prob = _problem_among(img, system, boxes, i, others, est, coupling, st, u)
-            f_old = prob.p_residual(est[i])
-        except ValueError:
-            continue
-        prob.evals = old.evaluations
-        fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
-        if noise_var is not None and _excess(img, boxes[i], u, f_old, noise_var) > EXCESS_SIGMA:
-            again = _solve(prob, st, ti - old.seconds)
-            if again.status != "failed" and (fit.status == "failed"
-                                             or again.mismatch["residual"] < fit.mismatch["residual"]):
-                fit = again
-        if fit.status != "failed" and fit.mismatch["residual"] < f_old:
-            fits[i], est[i] = fit, np.array([fit.x, fit.y, fit.z, fit.d])
-        else:
-            fits[i] = _finish(prob, st, ti - old.seconds, old.initial, est[i], old.uncertainty)
-        coupling[i] = prob.coupling(est[i])
+    ti = time.perf_counter()
+    try:
+        prob = _problem_among(img, system, boxes, i, others, est, coupling, st, u)
+        f_old = prob.p_residual(est[i])
+    except ValueError:
+        return None
+    prob.evals = old.evaluations
+    fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
+    if noise_var is not None and _excess(img, boxes[i], u, f_old, noise_var) > EXCESS_SIGMA:
+        again = _solve(prob, st, ti - old.seconds)
+        if again.status != "failed" and (fit.status == "failed"
+                                         or again.mismatch["residual"] < fit.mismatch["residual"]):
+            fit = again
+    if fit.status != "failed" and fit.mismatch["residual"] < f_old:
+        new = np.array([fit.x, fit.y, fit.z, fit.d])
+    else:
+        new = est[i]
+        fit = _finish(prob, st, ti - old.seconds, old.initial, new, old.uncertainty)
+    return fit, new, prob.coupling(new)
 
 
 _WORKER = {}
@@ -760,6 +797,18 @@ def _init_worker(img, system, boxes, settings, u, sweeps, joint_max):
 def _cluster_task(cluster):
     w = _WORKER
     return _fit_cluster(*w["args"], cluster, w["st"], *w["rest"])
+
+
+def _boundary_task(i, others, est, coupling, old, noise_var):
+    w = _WORKER
+    return _boundary_refit(*w["args"], i, others, est, coupling, old, w["st"], w["rest"][0], noise_var)
+
+
+def _run_here(fn, *args):
+    """``fn(*args)`` run in this process, as a done future: the one-process path of the schedule."""
+    job = concurrent.futures.Future()
+    job.set_result(fn(*args))
+    return job
 
 
 def _restart_task(cluster, fits, est, coupling, poor):
@@ -784,6 +833,16 @@ def _typical_explained(excess):
     """
     values = excess[np.isfinite(excess)]
     return bool(values.size) and float(np.median(values)) < EXCESS_SIGMA
+
+
+def _explained_already(excess):
+    """Whether :func:`_typical_explained` holds at the end whatever the particles not fitted yet
+    (nan in ``excess`` (N,)) give: more than half of all N fitted and explained.
+
+    The median of the m <= N finite excesses at the end is below ``EXCESS_SIGMA`` once more
+    than m // 2 of them are, and N // 2 + 1 such particles are more than that for any m.
+    """
+    return int(np.sum(np.isfinite(excess) & (excess < EXCESS_SIGMA))) >= excess.size // 2 + 1
 
 
 def _model_explains(img, boxes, u, fits, noise_var):
@@ -821,8 +880,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         Clusters of 2 to ``joint_max`` particles get a final joint polish of all their
         parameters (0: none). The cost grows with the square of the cluster size.
     workers : int
-        Local processes the overlap clusters are shared out to (1: this process). Clusters are
-        independent, so the result is the same, bit for bit: BLAS runs on one thread here as in
+        Local processes the overlap clusters, their restarts and the boundary refits are shared
+        out to (1: this process). Each task is independent of the others running beside it, so
+        the result is the same, bit for bit: BLAS runs on one thread here as in
         the workers (a multi-threaded BLAS rounds differently, which moves optimiser paths by
         round-off). Each worker is a fresh single-threaded process (about a second to start and
         fill its caches) that opens its own OpenCL context. For a batch of frames,
@@ -833,9 +893,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         Search a particle again from its box, with the others in place, where the model of its
         cluster leaves its snippet unexplained at the pixel noise (chi-square excess above
         ``EXCESS_SIGMA`` of its standard deviations); kept where the cluster's residual drops.
-        This runs once every cluster is solved, and only where the model explains the frame's
-        typical particle (median excess below ``EXCESS_SIGMA``; not the case on real frames,
-        whose optics the model approximates).
+        This runs only where the model explains the frame's typical particle (median excess
+        below ``EXCESS_SIGMA``; not the case on real frames, whose optics the model
+        approximates), a solved cluster's restarts as soon as that is decided.
     noise_var : float, optional
         Pixel noise variance of ``image`` (intensity units squared) for that test; default:
         estimated from the pixels no box reaches (:func:`frame_noise_var`; no restarts where
@@ -901,15 +961,11 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             for i, (fit, e, beta) in per_particle.items():
                 fits[i], est[i], coupling[i] = fit, e, beta
 
-    def to_restart(excess):
-        """(cluster, its unexplained particles) of each jointly polished cluster that has any."""
-        out = []
-        for c in clusters:
-            live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
-            poor = [i for i in live if excess[i] > EXCESS_SIGMA]
-            if st.polish and 2 <= len(live) <= joint_max and poor:
-                out.append((c, poor))
-        return out
+    def poor_of(c, excess):
+        """The unexplained particles of cluster ``c`` where it is jointly polished, else []."""
+        live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
+        poor = [i for i in live if excess[i] > EXCESS_SIGMA]
+        return poor if st.polish and 2 <= len(live) <= joint_max else []
 
     def args(c):
         return c, {i: fits[i] for i in c}, {i: est[i] for i in c}, {i: coupling[i] for i in c}
@@ -917,33 +973,72 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     pool = None
     with contextlib.ExitStack() as stack:
         if workers == 1:
-            solved = [_fit_cluster(img, system, boxes, c, st, u, sweeps, joint_max) for c in clusters]
+            submit = _run_here
+            fit_task = functools.partial(_fit_cluster, img, system, boxes)
+            restart_task = functools.partial(_restart_cluster, img, system, boxes)
+            fit_args, restart_args = (st, u, sweeps, joint_max), (st, u)
         else:
             pool = stack.enter_context(process_pool(workers, _init_worker,
                                                     (img, system, boxes, settings, u, sweeps, joint_max)))
-            # largest clusters first, so that no big one starts last while the other workers idle
-            by_size = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
-            futures = {k: pool.submit(_cluster_task, clusters[k]) for k in by_size}
-            solved = [futures[k].result() for k in range(len(clusters))]
-        take(solved)
-        excess = None if noise_var is None else _excesses(img, boxes, u, fits, noise_var)
-        explained = excess is not None and _typical_explained(excess)
-        todo = to_restart(excess) if explained else []
-        if pool is None:
-            restarted = [_restart_cluster(img, system, boxes, *args(c), st, u, poor) for c, poor in todo]
-        else:
-            restarted = [f.result() for f in [pool.submit(_restart_task, *args(c), poor) for c, poor in todo]]
-    take(restarted)
-    timings = {"clusters": [seconds for _, seconds in solved], "restarts": [seconds for _, seconds in restarted]}
-    if restarted:
-        # the boundary pass's restarts take the same gate, at the fits as they now are
-        explained = _model_explains(img, boxes, u, fits, noise_var)
-    if not explained:
-        noise_var = None
-    if split and len(clusters) > 1:
-        tb = time.perf_counter()
-        _boundary_pass(img, system, boxes, clusters, fits, est, coupling, st, u, margin, noise_var)
-        timings["boundary"] = time.perf_counter() - tb
+            submit, fit_task, restart_task = pool.submit, _cluster_task, _restart_task
+            fit_args = restart_args = ()
+        # A cluster's restarts depend on its own fits only, and the gate on the frame's median
+        # excess can be decided before every cluster is solved (_explained_already): the solved
+        # clusters' restarts start then, ahead of the clusters not started yet, so the biggest
+        # cluster's restarts do not run last and alone. The result is that of restarting
+        # after every cluster.
+        excess = np.full(len(boxes), np.nan)
+        waiting = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
+        ready, queued, running = [], set(), {}
+        solved, restarted = [None] * len(clusters), {}
+        explained = False
+        while waiting or ready or running:
+            while len(running) < workers and (ready or waiting):
+                if ready:
+                    k, poor = ready.pop(0)
+                    job = submit(restart_task, *args(clusters[k]), *restart_args, poor)
+                else:
+                    k = waiting.pop(0)
+                    job = submit(fit_task, clusters[k], *fit_args)
+                running[job] = k
+            for job in concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)[0]:
+                k = running.pop(job)
+                if k in queued:
+                    restarted[k] = job.result()
+                    take([restarted[k]])
+                    continue
+                solved[k] = job.result()
+                take([solved[k]])
+                if noise_var is not None:
+                    excess[clusters[k]] = _excesses(img, [boxes[i] for i in clusters[k]], u,
+                                                    [fits[i] for i in clusters[k]], noise_var)
+            if noise_var is not None and not explained:
+                explained = (_explained_already(excess)
+                             or all(s is not None for s in solved) and _typical_explained(excess))
+            if explained:
+                for k, c in enumerate(clusters):
+                    if solved[k] is not None and k not in queued:
+                        queued.add(k)
+                        poor = poor_of(c, excess)
+                        if poor:
+                            ready.append((k, poor))
+        restarted = [restarted[k] for k in sorted(restarted)]
+        timings = {"clusters": [seconds for _, seconds in solved], "restarts": [seconds for _, seconds in restarted]}
+        if restarted:
+            # the boundary pass's restarts take the same gate, at the fits as they now are
+            explained = _model_explains(img, boxes, u, fits, noise_var)
+        if not explained:
+            noise_var = None
+        if split and len(clusters) > 1:
+            tb = time.perf_counter()
+            if pool is None:
+                def refit(*a):
+                    return _run_here(_boundary_refit, img, system, boxes, *a, st, u, noise_var)
+            else:
+                def refit(*a):
+                    return pool.submit(_boundary_task, *a, noise_var)
+            _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin, refit, workers)
+            timings["boundary"] = time.perf_counter() - tb
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):
         if not np.all(np.isfinite(xyzd[i])):

@@ -504,3 +504,70 @@ def test_restarts_run_a_second_round_with_the_first_ones_in_place():
     assert [1, 14, 15] in res.clusters
     d_err = np.abs(res.particles.d - sub.d)
     assert np.all(d_err[[1, 14, 15]] < 3e-6), d_err * 1e6
+
+
+def test_gate_decided_early_holds_whatever_the_rest_give():
+    from ipicl.frame import EXCESS_SIGMA, _explained_already, _typical_explained
+
+    rng = np.random.default_rng(5)
+    decided = 0
+    for _ in range(400):
+        n = int(rng.integers(1, 12))
+        final = rng.choice([0.5, 3.0, 7.0, 40.0, np.nan, -np.inf], size=n, p=[0.3, 0.2, 0.2, 0.2, 0.05, 0.05])
+        known = final.copy()
+        known[rng.random(n) < 0.5] = np.nan
+        if _explained_already(known):
+            decided += 1
+            assert _typical_explained(final)
+            # the worst the rest could give: every particle not fitted yet unexplained
+            worst = np.where(np.isnan(known), 10 * EXCESS_SIGMA, known)
+            assert _typical_explained(worst)
+    assert decided > 20
+    assert not _explained_already(np.array([0.0, 0.0, np.nan, np.nan]))
+    assert _explained_already(np.array([0.0, 0.0, 0.0, np.nan]))
+
+
+def test_boundary_refits_wait_only_for_the_ones_they_hold_in_the_background(monkeypatch):
+    """The boundary pass's schedule: a refit starts beside the earlier ones that neither holds
+    the other in its background, and after those it does, at their new estimates."""
+    import concurrent.futures
+    from ipicl import frame
+
+    # particles 0 and 1 reach into each other's windows, 3 into 4's
+    monkeypatch.setattr(frame, "_intruders", lambda *a: {0: [1], 1: [0], 3: [4]})
+    clusters = [[0], [1], [2], [3], [4]]
+    fits = [ipicl.fit.ParticleFit(0, 0, 0, 0, "ok", {}, {}, 0, 0.0, {}, "") for _ in range(5)]
+    est = [np.full(4, float(i)) for i in range(5)]
+    coupling = np.ones(5, complex)
+    batches, seen = [], {}
+
+    def submit(i, others, e, c, old):
+        seen[i] = {k: float(v[0]) for k, v in e.items()}
+        batches.append(i)
+        job = concurrent.futures.Future()
+        job.set_result((old, np.full(4, 10.0 + i), 2.0 + 0j))
+        return job
+
+    frame._boundary_pass(np.zeros((8, 8)), [None] * 5, clusters, fits, est, coupling, 1.0, 4.0, submit, workers=2)
+    assert batches[:2] == [0, 3] and batches[2] == 1
+    assert seen[0] == {0: 0.0, 1: 1.0}
+    assert seen[1] == {1: 1.0, 0: 10.0}
+    assert seen[3] == {3: 3.0, 4: 4.0}
+    assert [float(e[0]) for e in est] == [10.0, 11.0, 2.0, 13.0, 4.0]
+    assert coupling[0] == coupling[1] == coupling[3] == 2.0 and coupling[2] == 1.0
+
+
+def test_restarts_and_boundary_refits_in_workers_give_the_same_answer():
+    """Frame 760's boundary case (its two-particle cluster leaves the dim one unexplained, so
+    it is restarted too), fitted in one process and on two: the same result, bit for bit."""
+    img, system, boxes, sub = _table2_subframe(760, [1, 2, 18])
+    kw = dict(noise_var=0.001)
+    with process_pool(1) as pool:
+        here = pool.submit(_fit_frame, img, system, boxes, kw).result()
+    pooled = ipicl.fit_frame(img, system, boxes, workers=2, **kw)
+    assert "boundary" in here.timings and "boundary" in pooled.timings
+    assert len(here.timings["restarts"]) == len(pooled.timings["restarts"]) == 1
+    for name in "xyzd":
+        assert np.array_equal(getattr(pooled.particles, name), getattr(here.particles, name))
+    assert pooled.status == here.status
+    assert np.array_equal(pooled.amplitude, here.amplitude)
