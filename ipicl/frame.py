@@ -21,7 +21,7 @@ The paper optimises all 4N parameters of a frame at once. Here:
   two overlapping particles would have to move together.
 * **Restarts where the model falls short.** A particle whose snippet the cluster's model leaves
   unexplained at the frame's pixel noise (``frame_noise_var``, a chi-square excess above
-  ``EXCESS_SIGMA``) is searched again from its box with the others in place, kept where the
+  ``RESTART_SIGMA``) is searched again from its box with the others in place, kept where the
   cluster's residual drops (``_restart_cluster``, where the model explains the frame's typical
   particle; and in the boundary pass).
 * **Scheduling.** Clusters run largest first on the worker processes; a solved cluster's
@@ -446,7 +446,14 @@ _DOUBTFUL = ("at_bound", "poor_fit")
 
 #: Chi-square excess (standard deviations of the chi-square of a snippet's pixels) above which a
 #: clustered particle's fit does not explain its snippet at the frame's pixel noise, and it is
-#: searched again from its box with its neighbours in place.
+#: searched again from its box with its neighbours in place. A restart is kept only where the
+#: cluster's residual drops, so a false alarm costs time, not accuracy: at noise 0.001 on the
+#: ten table-2 frames, 2 fixed 3 outliers that 5 left and made none (3 fixed one of them;
+#: docs/dense_frames.md, bench/results/table2_low_noise_cluster_workers_restart_sigma2.md).
+RESTART_SIGMA = 2.0
+
+#: The frame's model explains its typical particle where the median chi-square excess of the
+#: fitted particles is below this; restarts run only then (:func:`_typical_explained`).
 EXCESS_SIGMA = 5.0
 
 #: Rounds of restarts over a cluster's unexplained particles before the joint check.
@@ -656,7 +663,7 @@ def _joint_uncertainty(joint, live, est, fits, coupling):
 
 def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, poor):
     """Search again from its box each particle ``poor`` of a jointly polished cluster, those
-    whose snippet the model leaves unexplained (chi-square excess above ``EXCESS_SIGMA``), the
+    whose snippet the model leaves unexplained (chi-square excess above ``RESTART_SIGMA``), the
     others in place; kept where the cluster's joint residual drops.
 
     ``fits``, ``est``, ``coupling``: the cluster's particles' results (dicts by particle).
@@ -753,14 +760,15 @@ def _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin_px, subm
                 fits[j], est[j], coupling[j] = job.result()
 
 
-def _boundary_refit(img, system, boxes, i, others, est, coupling, old, st, u, noise_var=None):
+def _boundary_refit(img, system, boxes, i, others, est, coupling, old, st, u, noise_var=None,
+                    restart_sigma=RESTART_SIGMA):
     """Particle i refitted from its estimate with ``others`` in its background at their
     estimates, its diameter basins screened again; kept where it explains the snippet better
     than the estimate does under the same model. Either way its mismatches and status are
     those of this model (:func:`_boundary_pass`).
 
     With the frame's noise variance ``noise_var``, a particle that this model still leaves
-    unexplained at the estimate (chi-square excess above ``EXCESS_SIGMA``) is also searched
+    unexplained at the estimate (chi-square excess above ``restart_sigma``) is also searched
     again from its box, and the better of the two refits kept (table 2, frame 760 at +-5 px: a
     250 um bubble beside another cluster's PI, sized 31 um, then 1.1 um off).
 
@@ -774,7 +782,7 @@ def _boundary_refit(img, system, boxes, i, others, est, coupling, old, st, u, no
         return None
     prob.evals = old.evaluations
     fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
-    if noise_var is not None and _excess(img, boxes[i], u, f_old, noise_var) > EXCESS_SIGMA:
+    if noise_var is not None and _excess(img, boxes[i], u, f_old, noise_var) > restart_sigma:
         again = _solve(prob, st, ti - old.seconds)
         if again.status != "failed" and (fit.status == "failed"
                                          or again.mismatch["residual"] < fit.mismatch["residual"]):
@@ -799,9 +807,10 @@ def _cluster_task(cluster):
     return _fit_cluster(*w["args"], cluster, w["st"], *w["rest"])
 
 
-def _boundary_task(i, others, est, coupling, old, noise_var):
+def _boundary_task(i, others, est, coupling, old, noise_var, restart_sigma):
     w = _WORKER
-    return _boundary_refit(*w["args"], i, others, est, coupling, old, w["st"], w["rest"][0], noise_var)
+    return _boundary_refit(*w["args"], i, others, est, coupling, old, w["st"], w["rest"][0], noise_var,
+                           restart_sigma)
 
 
 def _run_here(fn, *args):
@@ -852,7 +861,7 @@ def _model_explains(img, boxes, u, fits, noise_var):
 
 @one_blas_thread
 def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=True, margin_px=None,
-              joint_max=8, workers=1, restarts=True, noise_var=None, **settings):
+              joint_max=8, workers=1, restarts=True, noise_var=None, restart_sigma=RESTART_SIGMA, **settings):
     """Fit every particle of a frame, overlapping particles together.
 
     Parameters
@@ -892,7 +901,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     restarts : bool
         Search a particle again from its box, with the others in place, where the model of its
         cluster leaves its snippet unexplained at the pixel noise (chi-square excess above
-        ``EXCESS_SIGMA`` of its standard deviations); kept where the cluster's residual drops.
+        ``restart_sigma`` of its standard deviations); kept where the cluster's residual drops.
         This runs only where the model explains the frame's typical particle (median excess
         below ``EXCESS_SIGMA``; not the case on real frames, whose optics the model
         approximates), a solved cluster's restarts as soon as that is decided.
@@ -901,6 +910,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         estimated from the pixels no box reaches (:func:`frame_noise_var`; no restarts where
         too few are left). An overestimate hides unexplained particles: with PIs the boxes
         miss, pass the camera's own value.
+    restart_sigma : float
+        Chi-square excess (its standard deviations, >= 0) above which a particle counts as
+        unexplained for the restarts. Lower finds more wrong basins for more time: a restart
+        is kept only where the cluster's residual drops, so a false alarm costs time only.
     **settings
         Fields of :class:`ipicl.fit.FitSettings`.
 
@@ -944,6 +957,11 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     if noise_var is not None and not (isinstance(noise_var, (int, float)) and not isinstance(noise_var, bool)
                                       and np.isfinite(noise_var) and noise_var > 0):
         raise ValueError(f"noise_var must be a finite number > 0 (intensity units squared), got {noise_var!r}")
+    if not (isinstance(restart_sigma, (int, float)) and not isinstance(restart_sigma, bool)
+            and np.isfinite(restart_sigma) and restart_sigma >= 0):
+        raise ValueError(f"restart_sigma must be a finite number >= 0 (chi-square standard deviations), "
+                         f"got {restart_sigma!r}")
+    restart_sigma = float(restart_sigma)
     if not isinstance(restarts, (bool, np.bool_)):
         raise ValueError(f"restarts must be True or False, got {restarts!r}")
     if not restarts:
@@ -964,7 +982,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     def poor_of(c, excess):
         """The unexplained particles of cluster ``c`` where it is jointly polished, else []."""
         live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
-        poor = [i for i in live if excess[i] > EXCESS_SIGMA]
+        poor = [i for i in live if excess[i] > restart_sigma]
         return poor if st.polish and 2 <= len(live) <= joint_max else []
 
     def args(c):
@@ -1033,10 +1051,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             tb = time.perf_counter()
             if pool is None:
                 def refit(*a):
-                    return _run_here(_boundary_refit, img, system, boxes, *a, st, u, noise_var)
+                    return _run_here(_boundary_refit, img, system, boxes, *a, st, u, noise_var, restart_sigma)
             else:
                 def refit(*a):
-                    return pool.submit(_boundary_task, *a, noise_var)
+                    return pool.submit(_boundary_task, *a, noise_var, restart_sigma)
             _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin, refit, workers)
             timings["boundary"] = time.perf_counter() - tb
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])

@@ -147,6 +147,14 @@ def test_bad_noise_var(noise_var):
         ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], noise_var=noise_var)
 
 
+@pytest.mark.parametrize("sigma", [-1.0, np.nan, np.inf, "2", True, None])
+def test_bad_restart_sigma(sigma):
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    with pytest.raises(ValueError, match="restart_sigma must be a finite number >= 0"):
+        ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], restart_sigma=sigma)
+
+
 @pytest.mark.parametrize("restarts", [0, 1, "yes", None])
 def test_bad_restarts(restarts):
     system = presets.bubble_tank()
@@ -571,3 +579,13 @@ def test_restarts_and_boundary_refits_in_workers_give_the_same_answer():
         assert np.array_equal(getattr(pooled.particles, name), getattr(here.particles, name))
     assert pooled.status == here.status
     assert np.array_equal(pooled.amplitude, here.amplitude)
+
+
+def test_restart_sigma_sets_which_particles_are_restarted():
+    """Frame 760's boundary case: its dim particle is restarted at the default threshold, and
+    no particle is where the threshold lies above every excess."""
+    img, system, boxes, sub = _table2_subframe(760, [1, 2, 18])
+    high = ipicl.fit_frame(img, system, boxes, noise_var=0.001, restart_sigma=1e9)
+    assert high.timings["restarts"] == []
+    low = ipicl.fit_frame(img, system, boxes, noise_var=0.001)
+    assert len(low.timings["restarts"]) == 1
