@@ -813,6 +813,15 @@ def _boundary_task(i, others, est, coupling, old, noise_var, restart_sigma):
                            restart_sigma)
 
 
+def _check_number(name, value, bound, unit):
+    """``value`` as a float where it is a finite real number (not a bool, not a string) with
+    ``bound`` (``"> 0"`` or ``">= 0"``); else a ValueError naming ``name``, its range and ``unit``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+    if not (ok and (value > 0 if bound == "> 0" else value >= 0)):
+        raise ValueError(f"{name} must be a finite number {bound} ({unit}), got {value!r}")
+    return float(value)
+
+
 def _run_here(fn, *args):
     """``fn(*args)`` run in this process, as a done future: the one-process path of the schedule."""
     job = concurrent.futures.Future()
@@ -954,22 +963,15 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     margin = u + _RING_MARGIN_PX if margin_px is None else float(margin_px)
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     workers = min(int(workers), len(clusters))
-    if noise_var is not None and not (isinstance(noise_var, (int, float)) and not isinstance(noise_var, bool)
-                                      and np.isfinite(noise_var) and noise_var > 0):
-        raise ValueError(f"noise_var must be a finite number > 0 (intensity units squared), got {noise_var!r}")
-    if not (isinstance(restart_sigma, (int, float)) and not isinstance(restart_sigma, bool)
-            and np.isfinite(restart_sigma) and restart_sigma >= 0):
-        raise ValueError(f"restart_sigma must be a finite number >= 0 (chi-square standard deviations), "
-                         f"got {restart_sigma!r}")
-    restart_sigma = float(restart_sigma)
+    if noise_var is not None:
+        noise_var = _check_number("noise_var", noise_var, "> 0", "intensity units squared")
+    restart_sigma = _check_number("restart_sigma", restart_sigma, ">= 0", "chi-square standard deviations")
     if not isinstance(restarts, (bool, np.bool_)):
         raise ValueError(f"restarts must be True or False, got {restarts!r}")
     if not restarts:
         noise_var = None
     elif noise_var is None:
         noise_var = frame_noise_var(img, boxes, margin)
-    else:
-        noise_var = float(noise_var)
     fits = [None] * len(boxes)
     est = [None] * len(boxes)
     coupling = np.ones(len(boxes), complex)
@@ -988,18 +990,18 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     def args(c):
         return c, {i: fits[i] for i in c}, {i: est[i] for i in c}, {i: coupling[i] for i in c}
 
-    pool = None
     with contextlib.ExitStack() as stack:
+        # the same tasks here or in the workers, which hold the frame and the settings themselves
         if workers == 1:
             submit = _run_here
-            fit_task = functools.partial(_fit_cluster, img, system, boxes)
-            restart_task = functools.partial(_restart_cluster, img, system, boxes)
-            fit_args, restart_args = (st, u, sweeps, joint_max), (st, u)
+            fit_task, restart_task, boundary_task = (functools.partial(f, img, system, boxes) for f in
+                                                     (_fit_cluster, _restart_cluster, _boundary_refit))
+            fit_args, local_args = (st, u, sweeps, joint_max), (st, u)
         else:
             pool = stack.enter_context(process_pool(workers, _init_worker,
                                                     (img, system, boxes, settings, u, sweeps, joint_max)))
-            submit, fit_task, restart_task = pool.submit, _cluster_task, _restart_task
-            fit_args = restart_args = ()
+            submit, fit_task, restart_task, boundary_task = pool.submit, _cluster_task, _restart_task, _boundary_task
+            fit_args = local_args = ()
         # A cluster's restarts depend on its own fits only, and the gate on the frame's median
         # excess can be decided before every cluster is solved (_explained_already): the solved
         # clusters' restarts start then, ahead of the clusters not started yet, so the biggest
@@ -1014,7 +1016,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             while len(running) < workers and (ready or waiting):
                 if ready:
                     k, poor = ready.pop(0)
-                    job = submit(restart_task, *args(clusters[k]), *restart_args, poor)
+                    job = submit(restart_task, *args(clusters[k]), *local_args, poor)
                 else:
                     k = waiting.pop(0)
                     job = submit(fit_task, clusters[k], *fit_args)
@@ -1049,12 +1051,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             noise_var = None
         if split and len(clusters) > 1:
             tb = time.perf_counter()
-            if pool is None:
-                def refit(*a):
-                    return _run_here(_boundary_refit, img, system, boxes, *a, st, u, noise_var, restart_sigma)
-            else:
-                def refit(*a):
-                    return pool.submit(_boundary_task, *a, noise_var, restart_sigma)
+
+            def refit(*a):
+                return submit(boundary_task, *a, *local_args, noise_var, restart_sigma)
+
             _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin, refit, workers)
             timings["boundary"] = time.perf_counter() - tb
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
