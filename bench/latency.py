@@ -70,6 +70,11 @@ def label(code):
     return rev + ("+" if dirty else "")
 
 
+def row(*cells):
+    """One Markdown table row."""
+    return "| " + " | ".join(cells) + " |"
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--code", nargs="+", default=[str(ROOT)], help="checkouts to time (default: this one)")
@@ -91,9 +96,9 @@ def main(argv=None):
             diffs = [float(np.max(np.abs(np.array(g["xyzd"]) - ref) / np.abs(ref))) for g in got]
             for k, g in enumerate(got):
                 walls[scale][k].append(g["wall"])
-            rows.append(f"| {seed} | +-{scale:g} px | " + " | ".join(f"{g['wall']:.1f}" for g in got)
-                        + " | " + " | ".join(f"{d:.1e}" for d in diffs[1:]) + " | "
-                        + " / ".join(str(g["outliers"]) for g in got) + " |")
+            rows.append(row(str(seed), f"+-{scale:g} px", *(f"{g['wall']:.1f}" for g in got),
+                            *(f"{d:.1e}" for d in diffs[1:]), " / ".join(str(g["outliers"]) for g in got)))
+    num, others = ["---:"] * len(names), ["---:"] * (len(names) - 1)
     lines = ["# Latency: one table-2 frame at a time, clusters on worker processes", "",
              f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
              f"- command: `{_host.command('latency.py', sys.argv[1:] if argv is None else argv)}`",
@@ -102,17 +107,16 @@ def main(argv=None):
              f"- {args.frames} frames x 20 particles (bench/table2.py seeds from {args.seed}), noise variance "
              f"{args.noise_var:g}; each frame fitted by each checkout in turn, each in a fresh process",
              "- checkouts: " + ", ".join(f"`{n}` ({c})" for n, c in zip(names, args.code)), "",
-             "| frame | box | " + " | ".join(f"{n} (s)" for n in names) + " | "
-             + " | ".join(f"max rel diff {n}" for n in names[1:]) + " | d outliers |",
-             "| ---: | --- | " + " | ".join("---:" for _ in names) + " | " + " | ".join("---:" for _ in names[1:])
-             + " | --- |", *rows, "", "| box | " + " | ".join(f"{n} median (s)" for n in names)
-             + " | " + " | ".join(f"{n} / {names[0]}" for n in names[1:]) + " | frames <= 30 s |",
-             "| --- | " + " | ".join("---:" for _ in names) + " | " + " | ".join("---:" for _ in names[1:]) + " | --- |"]
+             row("frame", "box", *(f"{n} (s)" for n in names), *(f"max rel diff {n}" for n in names[1:]),
+                 "d outliers"),
+             row("---:", "---", *num, *others, "---"), *rows, "",
+             row("box", *(f"{n} median (s)" for n in names), *(f"{n} / {names[0]}" for n in names[1:]),
+                 "frames <= 30 s"),
+             row("---", *num, *others, "---")]
     for scale in args.scales:
         med = [float(np.median(w)) for w in walls[scale]]
-        lines.append(f"| +-{scale:g} px | " + " | ".join(f"{m:.1f}" for m in med) + " | "
-                     + " | ".join(f"{m / med[0]:.2f}" for m in med[1:]) + " | "
-                     + " / ".join(str(int(np.sum(np.array(w) <= 30.0))) for w in walls[scale]) + " |")
+        lines.append(row(f"+-{scale:g} px", *(f"{m:.1f}" for m in med), *(f"{m / med[0]:.2f}" for m in med[1:]),
+                         " / ".join(str(int(np.sum(np.array(w) <= 30.0))) for w in walls[scale])))
     _host.write_markdown(args.out, lines)
 
 
