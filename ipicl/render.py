@@ -177,10 +177,16 @@ class _Geometry:
         return self.index.size
 
 
-def _table(c, q, u0, du, j0, n):
-    """c * exp(-q (u0 + du (j0 + j))^2) for j < n; c, q of shape (L,) -> (L, n) complex128."""
+def _table(c, q, u0, du, j0, n, phase=None):
+    """c * exp(-q (u0 + du (j0 + j))^2) for j < n, times ``phase`` (n,) if given; c, q of shape
+    (L,) -> (L, n) complex128."""
     u = u0 + du * (j0 + np.arange(n))
-    return c[:, None] * np.exp(-q[:, None] * (u * u)[None, :])
+    t = np.multiply(q[:, None], -(u * u))
+    np.exp(t, out=t)
+    t *= c[:, None]
+    if phase is not None:
+        t *= phase
+    return t
 
 
 def _footprint_weight(cols, b, cc, rad_c):
@@ -195,11 +201,13 @@ def _footprint_weight(cols, b, cc, rad_c):
 
 def _render_numpy(geo, mode, groups=None, n_groups=1):
     """The float64 reference: (rows, cols), or (n_groups, rows, cols) with emitter ``e`` of
-    ``geo`` added to image ``groups[e]``."""
+    ``geo`` added to image ``groups[e]``; for ``"field"`` with the field phase applied."""
     nrf, ncf = geo.shape_fine
     coherent = mode in ("intensity", "modulus", "field")
     dtype = np.complex128 if coherent else np.float64
     acc = np.zeros((nrf, ncf) if groups is None else (n_groups, nrf, ncf), dtype)
+    # the quadratic field phase is separable: it goes into the 1-D row and column factors
+    ey, ex = _field_phase_factors(*geo.field_phase, nrf, ncf) if mode == "field" else (None, None)
     rows_key = Y = b = None
     for e in range(len(geo)):
         c_lo = max(0, int(np.ceil(geo.cc[e] - geo.rad_c[e])))
@@ -208,14 +216,16 @@ def _render_numpy(geo, mode, groups=None, n_groups=1):
         r_hi = min(nrf, int(np.floor(geo.rc[e] + geo.rad_r[e])) + 1)
         if c_hi <= c_lo or r_hi <= r_lo:
             continue
-        X = _table(geo.x_c[e], geo.x_q[e], geo.x_u0[e], geo.du, c_lo, c_hi - c_lo)
+        X = _table(geo.x_c[e], geo.x_q[e], geo.x_u0[e], geo.du, c_lo, c_hi - c_lo,
+                   None if ex is None else ex[c_lo:c_hi])
         # a particle's glare points differ only in x: they share the row factors and the rows' weight
         key = (r_lo, r_hi, geo.y_u0[e], geo.rc[e], geo.rad_r[e], geo.y_c[e].tobytes(), geo.y_q[e].tobytes())
         if key != rows_key:
             rows_key = key
-            Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo)
+            Y = _table(geo.y_c[e], geo.y_q[e], geo.y_u0[e], geo.du, r_lo, r_hi - r_lo,
+                       None if ey is None else ey[r_lo:r_hi]).T
             b = (((np.arange(r_lo, r_hi, dtype=np.float64) - geo.rc[e]) / geo.rad_r[e]) ** 2 / _TAPER)[:, None]
-        f = Y.T @ X
+        f = Y @ X
         f *= _footprint_weight(np.arange(c_lo, c_hi, dtype=np.float64), b, geo.cc[e], geo.rad_c[e])
         view = (acc if groups is None else acc[groups[e]])[r_lo:r_hi, c_lo:c_hi]
         if coherent:
@@ -479,6 +489,8 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
     if _use_opencl(backend):
         q = _cl.get_queue(queue)
         img = _render_opencl(geo, mode, precision, q, terms, fast_math)
+        if mode == "field":
+            img = _apply_field_phase(img, geo)
     else:
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
             img = _render_numpy(geo, mode)
@@ -486,15 +498,11 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
 
 
 def _checked_image(img, geo, mode, s):
-    """The accumulated image(s) (..., rows s, cols s) as returned: the field phase applied
-    (``"field"``), overflow reported, ``s x s`` samples averaged per pixel."""
-    if mode == "field":
-        img = _apply_field_phase(img, geo)
-        # the real and imaginary parts' extremes: no pass of complex moduli
-        probe = max(float(np.abs(img.real).max()), float(np.abs(img.imag).max())) if img.size else 0.0
-    else:
-        probe = float(img.max()) if img.size else 0.0
-    if not np.isfinite(probe):
+    """The accumulated image(s) (..., rows s, cols s) as returned: overflow reported, ``s x s``
+    samples averaged per pixel."""
+    # one pass and no temporaries: a sum is finite only if every value is (or it overflows,
+    # which is an overflow of the image too)
+    if not np.isfinite(img.sum()):
         raise ValueError("amplitude: the rendered values overflow (|amplitude| too large for the field scale)")
     if s > 1:
         nr, nc = img.shape[-2] // s, img.shape[-1] // s
