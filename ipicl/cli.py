@@ -471,7 +471,7 @@ outputs (columns: docs/cli.md):
                                   failed frames with reasons
   OUT/pictures/NAME_overlay.png   frame, detection boxes (cyan), fits (circles: d in um, z in mm;
                                   green ok, yellow at_bound, orange low_signal, magenta poor_fit,
-                                  red failed)
+                                  blue no_fringes, red failed)
   OUT/pictures/NAME_residual.png  observed | rendered model | residual
   OUT/frames/NAME.csv, .json      per-frame results, written as each frame finishes (--resume)
 

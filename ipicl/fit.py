@@ -223,7 +223,9 @@ class ParticleFit:
         ``"ok"``; ``"at_bound"`` (a parameter ended on its bound: the box uncertainty may be too
         small); ``"low_signal"`` (the particle explains the snippet at less than
         :data:`LOW_SIGNIFICANCE` noise sigma: the frame barely shows it, its parameters are not
-        to be trusted); ``"poor_fit"`` (SSIM below 0.05: wrong model or not a particle); ``"failed"``
+        to be trusted); ``"no_fringes"`` (one glare point at the particle's scattering angle and
+        diameter, e.g. droplets in air between about 83 and 138 deg: no fringes, d is not
+        measured, see ``uncertainty``); ``"poor_fit"`` (SSIM below 0.05: wrong model or not a particle); ``"failed"``
         (the optimiser or the model failed; parameters are the initial guess).
     uncertainty : dict
         Standard deviation of x, y, z, d (m): from the likelihood (residual polish: curvature at
@@ -710,6 +712,10 @@ def _wide_box(prob, st):
 #: best so far (60 bubble-preset periods: 21 um of d).
 _BRANCH_DESCENT = 60
 
+#: Least fringe contrast (product of the two glare points' magnitudes), relative to the
+#: strongest pair's, of a glare-point pair whose period :func:`_fringe_period` counts.
+_PAIR_CONTRAST = 0.05
+
 #: Forward-difference step of :func:`_levenberg_marquardt`, in units of each parameter's interval.
 _LM_STEP = 1e-4
 
@@ -939,8 +945,13 @@ def _valley_diameters(prob, st, p, known):
 def _fringe_period(system, d):
     """Change of d (m) that turns the fringe phase by one period (relative glare-point phase).
 
-    The glare points' phases are geometric optics (the Debye correction only scales their
-    magnitudes), so the cached emitter table gives them.
+    With more than two glare points, the shortest period of the pairs whose fringes have at
+    least ``_PAIR_CONTRAST`` of the strongest pair's contrast (the product of their
+    magnitudes): the residual's minima in d lie that far apart. The two strongest glare points
+    alone can be a near-coincident pair with fringes tens of microns of d apart (bubbles below
+    the critical angle, 60 deg: 30 um), while a weaker but well separated one sets a period of
+    0.6 um. The glare points' phases are geometric optics (the Debye correction only scales
+    their magnitudes), so the cached emitter table gives them.
     """
     from .scattering import emitter_table
 
@@ -951,9 +962,11 @@ def _fringe_period(system, d):
     a1, a2 = a1[0][v1[0]], a2[0][v2[0]]
     if a1.size < 2 or a2.size != a1.size:
         return None
-    i, j = np.argsort(-np.abs(a1))[:2]
-    rate = np.angle(a2[i] * np.conj(a2[j]) * np.conj(a1[i] * np.conj(a1[j]))) / h
-    return abs(2 * np.pi / rate) if rate != 0 else None
+    i, j = np.triu_indices(a1.size, 1)
+    contrast = np.abs(a1[i]) * np.abs(a1[j])
+    rate = np.abs(np.angle(a2[i] * np.conj(a2[j]) * np.conj(a1[i] * np.conj(a1[j])))) / h
+    rate = rate[(contrast >= _PAIR_CONTRAST * contrast.max()) & (rate > 0)]
+    return float(2 * np.pi / rate.max()) if rate.size else None
 
 
 def _polish(prob, st, p2):
@@ -1359,6 +1372,14 @@ def _refine(prob, st, final, alternatives=()):
     return final, unc
 
 
+def _glare_point_count(system, p):
+    """Glare points (above the renderer's threshold) of the particle at p (x, y, z, d)."""
+    from .scattering import emitter_table
+
+    theta = float(system.scattering_angle_at(p[0], p[2]))
+    return int(emitter_table(system, [p[3]], theta)[2].sum())
+
+
 #: Below this significance (noise sigma) a fitted particle gets the status ``"low_signal"``: the
 #: usual 5 sigma of a detection.
 LOW_SIGNIFICANCE = 5.0
@@ -1414,6 +1435,9 @@ def _finish(prob, st, t0, initial, final, unc):
         # the snippet barely shows the particle: any bound or poor fit follows from that
         status, message = "low_signal", (f"the particle explains the snippet at {sig:.1f} noise sigma "
                                          f"(< {LOW_SIGNIFICANCE:g})")
+    elif _glare_point_count(prob.system, final) < 2:
+        status, message = "no_fringes", ("one glare point at this scattering angle and diameter: the PI has "
+                                          "no fringes, so d is not measured (its place moves with d as x does)")
     elif on_bound.any():
         # the bound is the likelier cause of a poor fit too: report it first
         names = [n for n, b in zip("xyzd", on_bound) if b]

@@ -56,7 +56,7 @@ COLUMNS = (
     ("box_row", float, "detection box centre row (pixels)"),
     ("box_d_px", float, "detection box diameter (pixels)"),
     ("box_score", float, "detector score in [0, 1] (1 for given boxes)"),
-    ("status", str, "ok, at_bound, low_signal, poor_fit or failed (see ipicl.fit.ParticleFit)"),
+    ("status", str, "ok, at_bound, low_signal, no_fringes, poor_fit or failed (see ipicl.fit.ParticleFit)"),
     ("mismatch_position", float, "P_pos: -SSIM of the no-interference image"),
     ("mismatch_diameter", float, "P_dia: -correlation of the Fourier magnitudes"),
     ("mismatch_coherent", float, "-SSIM of the image with interference (residual quality)"),

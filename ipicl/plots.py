@@ -17,6 +17,7 @@ STATUS_COLOURS = {
     "at_bound": (255, 200, 0),
     "low_signal": (255, 130, 0),
     "poor_fit": (255, 80, 255),
+    "no_fringes": (80, 140, 255),
     "failed": (255, 40, 40),
 }
 _BOX_COLOUR = (0, 200, 255)

@@ -44,6 +44,45 @@ def test_single_noisy_particle_recovered_from_1px_box(name, preset, kw, z, d):
     assert all(np.isfinite(v) for v in fit.mismatch.values())
 
 
+# More than two glare points: bubbles below the critical angle (60 deg: the two strongest almost
+# coincide, fringes 30 um of d apart, and a weaker far one sets fringes 0.575 um apart) and
+# droplets near the rainbow (140 deg: fringes 0.214 um apart from the weakest, reflection). The
+# fringe-phase period the polish steps by must be the fine one.
+MANY_GLARE_POINTS = [
+    ("bubble_60deg", presets.bubble_tank, 60.0, 2.66e-3, 44.0e-6),
+    ("droplet_140deg", presets.single_lens, 140.0, 5.58e-3, 88.2e-6),
+]
+
+
+@pytest.mark.parametrize("name,preset,deg,z,d", MANY_GLARE_POINTS, ids=[c[0] for c in MANY_GLARE_POINTS])
+def test_fringes_of_a_weaker_glare_point_pair_size_the_particle(name, preset, deg, z, d):
+    from ipicl.fit import _fringe_period
+
+    system = preset(scattering_angle=math.radians(deg))
+    shape = (200, 200)
+    col, row = 99.5, 99.5
+    x, y = system.from_pixels(col, row, z, shape)
+    img = observed(system, ipicl.Particles(x, y, z, d), shape, math.sqrt(1e-3), np.random.default_rng(3))
+    fit = fit_particle(img, system, ipicl.Box(col, row, system.d_pi(z) / system.pixel_pitch))
+    assert _fringe_period(system, d) < 1e-6
+    assert fit.status == "ok"
+    assert abs(fit.d - d) < 0.1e-6, (fit.d - d) * 1e6
+
+
+def test_droplet_with_one_glare_point_is_reported_unsized():
+    """Water droplets in air at 90 deg: refraction (p = 1) reaches at most 83 deg and p = 2 starts
+    at the rainbow, 138 deg, so the PI is one glare point's plain disc and d is not measured."""
+    system = presets.single_lens()
+    shape = (200, 200)
+    z, d = 4.5e-3, 146e-6
+    x, y = system.from_pixels(99.5, 99.5, z, shape)
+    img = observed(system, ipicl.Particles(x, y, z, d), shape, math.sqrt(1e-3), np.random.default_rng(3))
+    fit = fit_particle(img, system, ipicl.Box(99.5, 99.5, system.d_pi(z) / system.pixel_pitch))
+    assert fit.status == "no_fringes", fit.message
+    assert "no fringes" in fit.message
+    assert fit.uncertainty["d"] > 20e-6
+
+
 def test_fit_beats_the_box_and_reports_failures_explicitly():
     system = presets.bubble_tank()
     shape = (150, 150)
