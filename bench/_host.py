@@ -30,3 +30,40 @@ def write_markdown(path, lines):
     _Path(path).parent.mkdir(parents=True, exist_ok=True)
     _Path(path).write_text(text)
     print(text)
+
+
+def row(*cells):
+    """One Markdown table row."""
+    return "| " + " | ".join(cells) + " |"
+
+
+def checkout_label(code):
+    """The checkout's commit (short hash, ``+`` for uncommitted changes), else its folder's name."""
+    import subprocess
+
+    try:
+        rev = subprocess.run(["git", "-C", str(code), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(code), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return Path(code).resolve().name
+    return rev + ("+" if dirty else "")
+
+
+def run_in_checkout(code, script, args):
+    """Run ``python script args...`` in a fresh process that imports ``ipicl`` from the checkout
+    ``code``; the last line it prints is JSON with a ``source`` key (the folder of the ``ipicl``
+    it imported), checked against ``code``. Returns that JSON as a dict."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(Path(code).resolve()))
+    out = subprocess.run([sys.executable, str(script), *map(str, args)], env=env, capture_output=True, text=True,
+                         check=True)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    if Path(res["source"]).resolve() != (Path(code).resolve() / "ipicl"):
+        raise RuntimeError(f"the child imported ipicl from {res['source']}, not from {code}")
+    return res

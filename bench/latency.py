@@ -18,7 +18,6 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -49,30 +48,7 @@ def child(seed, scale, workers, noise_var):
 
 
 def run(code, seed, scale, workers, noise_var):
-    env = dict(os.environ, PYTHONPATH=str(Path(code).resolve()))
-    out = subprocess.run([sys.executable, __file__, "--child", str(seed), str(scale), str(workers), str(noise_var)],
-                         env=env, capture_output=True, text=True, check=True)
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    if Path(res["source"]).resolve() != (Path(code).resolve() / "ipicl"):
-        raise RuntimeError(f"the child imported ipicl from {res['source']}, not from {code}")
-    return res
-
-
-def label(code):
-    """The checkout's commit (short hash, ``+`` for uncommitted changes), else its folder's name."""
-    try:
-        rev = subprocess.run(["git", "-C", str(code), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(code), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return Path(code).resolve().name
-    return rev + ("+" if dirty else "")
-
-
-def row(*cells):
-    """One Markdown table row."""
-    return "| " + " | ".join(cells) + " |"
+    return _host.run_in_checkout(code, __file__, ["--child", seed, scale, workers, noise_var])
 
 
 def main(argv=None):
@@ -86,7 +62,7 @@ def main(argv=None):
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "latency.md"))
     args = parser.parse_args(argv)
     t_all = time.perf_counter()
-    names = [label(c) for c in args.code]
+    names = [_host.checkout_label(c) for c in args.code]
     rows, walls = [], {s: [[] for _ in args.code] for s in args.scales}
     for scale in args.scales:
         for f in range(args.frames):
@@ -96,7 +72,7 @@ def main(argv=None):
             diffs = [float(np.max(np.abs(np.array(g["xyzd"]) - ref) / np.abs(ref))) for g in got]
             for k, g in enumerate(got):
                 walls[scale][k].append(g["wall"])
-            rows.append(row(str(seed), f"+-{scale:g} px", *(f"{g['wall']:.1f}" for g in got),
+            rows.append(_host.row(str(seed), f"+-{scale:g} px", *(f"{g['wall']:.1f}" for g in got),
                             *(f"{d:.1e}" for d in diffs[1:]), " / ".join(str(g["outliers"]) for g in got)))
     num, others = ["---:"] * len(names), ["---:"] * (len(names) - 1)
     lines = ["# Latency: one table-2 frame at a time, clusters on worker processes", "",
@@ -107,15 +83,15 @@ def main(argv=None):
              f"- {args.frames} frames x 20 particles (bench/table2.py seeds from {args.seed}), noise variance "
              f"{args.noise_var:g}; each frame fitted by each checkout in turn, each in a fresh process",
              "- checkouts: " + ", ".join(f"`{n}` ({c})" for n, c in zip(names, args.code)), "",
-             row("frame", "box", *(f"{n} (s)" for n in names), *(f"max rel diff {n}" for n in names[1:]),
+             _host.row("frame", "box", *(f"{n} (s)" for n in names), *(f"max rel diff {n}" for n in names[1:]),
                  "d outliers"),
-             row("---:", "---", *num, *others, "---"), *rows, "",
-             row("box", *(f"{n} median (s)" for n in names), *(f"{n} / {names[0]}" for n in names[1:]),
+             _host.row("---:", "---", *num, *others, "---"), *rows, "",
+             _host.row("box", *(f"{n} median (s)" for n in names), *(f"{n} / {names[0]}" for n in names[1:]),
                  "frames <= 30 s"),
-             row("---", *num, *others, "---")]
+             _host.row("---", *num, *others, "---")]
     for scale in args.scales:
         med = [float(np.median(w)) for w in walls[scale]]
-        lines.append(row(f"+-{scale:g} px", *(f"{m:.1f}" for m in med), *(f"{m / med[0]:.2f}" for m in med[1:]),
+        lines.append(_host.row(f"+-{scale:g} px", *(f"{m:.1f}" for m in med), *(f"{m / med[0]:.2f}" for m in med[1:]),
                          " / ".join(str(int(np.sum(np.array(w) <= 30.0))) for w in walls[scale])))
     _host.write_markdown(args.out, lines)
 
