@@ -19,8 +19,8 @@ angle replaced. Each (medium, angle) runs in a fresh process per checkout, which
 Reported per checkout: the median and largest |d error|, the particles off by more than 1 um
 (a fringe-phase branch or more: 0.2-0.75 um of d at these angles) and by more than 10 um (the
 paper's outliers), and how many got the status ``no_fringes`` (a code without that status
-reports them ``ok``); with the glare points above the renderer's threshold and the fringe
-period the first checkout's polish steps by, at d = 100 um.
+reports them ``ok``), and the fringe period each checkout's polish steps by at d = 100 um; with
+the glare points above the renderer's threshold at d = 100 um.
 """
 
 import argparse
@@ -96,15 +96,15 @@ def main(argv=None):
             cells = []
             for k, g in enumerate(got):
                 err = np.abs([r["d_err"] for r in g["rows"]]) * 1e6
-                per_code[k] += g["rows"]
-                cells += [f"{np.median(err):.3f}", f"{err.max():.2f}", str(int(np.sum(err > 1))),
-                          str(int(np.sum(err > 10))), str(sum(r["status"] == "no_fringes" for r in g["rows"]))]
-            period = got[0]["period"]
-            rows.append(_host.row(medium, f"{deg:g}", str(got[0]["glare_points"]),
-                                  f"{period * 1e6:.3f}" if period else "none", *cells))
+                per_code[k] += [dict(r, fringes=got[0]["glare_points"] > 1) for r in g["rows"]]
+                cells += [f"{g['period'] * 1e6:.3f}" if g["period"] else "none", f"{np.median(err):.3f}",
+                          f"{err.max():.2f}", str(int(np.sum(err > 1))), str(int(np.sum(err > 10))),
+                          str(sum(r["status"] == "no_fringes" for r in g["rows"]))]
+            rows.append(_host.row(medium, f"{deg:g}", str(got[0]["glare_points"]), *cells))
     head = []
     for n in names:
-        head += [f"{n} median (um)", f"{n} max (um)", f"{n} > 1 um", f"{n} > 10 um", f"{n} no_fringes"]
+        head += [f"{n} period (um)", f"{n} median (um)", f"{n} max (um)", f"{n} > 1 um", f"{n} > 10 um",
+                 f"{n} no_fringes"]
     lines = ["# Single particles over the scattering angle: bubbles and droplets", "",
              f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
              f"- command: `{_host.command('angles.py', sys.argv[1:] if argv is None else argv)}`",
@@ -114,19 +114,21 @@ def main(argv=None):
              f"{SHAPE[0]} x {SHAPE[1]} px, noise variance {args.noise_var:g} of the normalised image, boxes "
              "+-1 px; bubbles: `bubble_tank`, droplets: `single_lens`, the scattering angle replaced",
              "- checkouts: " + ", ".join(f"`{n}` ({c})" for n, c in zip(names, args.code)),
-             f"- glare points and fringe period: at d = 100 um, by `{names[0]}`", "",
+             "- glare points (above the renderer's threshold) and fringe period: at d = 100 um", "",
              "|d error| of `fit_particle` per angle:", "",
-             _host.row("medium", "angle (deg)", "glare points", "period (um)", *head),
-             _host.row("---", "---:", "---:", "---:", *(["---:"] * len(head))), *rows, "",
-             "All angles:", "",
+             _host.row("medium", "angle (deg)", "glare points", *head),
+             _host.row("---", "---:", "---:", *(["---:"] * len(head))), *rows, "",
+             "All angles, and the particles with fringes (two glare points or more at d = 100 um):", "",
              _host.row("checkout", "particles", "median (um)", "> 1 um", "> 10 um", "no_fringes",
-                       "median s / particle"),
-             _host.row("---", "---:", "---:", "---:", "---:", "---:", "---:")]
+                       "with fringes", "> 1 um", "> 10 um", "median s / particle"),
+             _host.row("---", *(["---:"] * 9))]
     for n, got in zip(names, per_code):
         err = np.abs([r["d_err"] for r in got]) * 1e6
+        fringed = np.array([r["fringes"] for r in got])
         lines.append(_host.row(f"`{n}`", str(len(got)), f"{np.median(err):.3f}", str(int(np.sum(err > 1))),
                                str(int(np.sum(err > 10))), str(sum(r["status"] == "no_fringes" for r in got)),
-                               f"{np.median([r['seconds'] for r in got]):.2f}"))
+                               str(int(fringed.sum())), str(int(np.sum(err[fringed] > 1))),
+                               str(int(np.sum(err[fringed] > 10))), f"{np.median([r['seconds'] for r in got]):.2f}"))
     _host.write_markdown(args.out, lines)
 
 
