@@ -225,8 +225,9 @@ class ParticleFit:
         :data:`LOW_SIGNIFICANCE` noise sigma: the frame barely shows it, its parameters are not
         to be trusted); ``"no_fringes"`` (one glare point at the particle's scattering angle and
         diameter, e.g. droplets in air between about 83 and 138 deg: no fringes, d is not
-        measured, see ``uncertainty``); ``"poor_fit"`` (SSIM below 0.05: wrong model or not a particle); ``"failed"``
-        (the optimiser or the model failed; parameters are the initial guess).
+        measured, see ``uncertainty``); ``"poor_fit"`` (SSIM below 0.05: wrong model or not a
+        particle); ``"failed"`` (the optimiser or the model failed; parameters are the initial
+        guess).
     uncertainty : dict
         Standard deviation of x, y, z, d (m): from the likelihood (residual polish: curvature at
         the best fit plus the spread over fringe branches), else over perturbed restarts (nan

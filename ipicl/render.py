@@ -494,10 +494,10 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
     else:
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
             img = _render_numpy(geo, mode)
-    return _checked_image(img, geo, mode, oversample)
+    return _checked_image(img, oversample)
 
 
-def _checked_image(img, geo, mode, s):
+def _checked_image(img, s):
     """The accumulated image(s) (..., rows s, cols s) as returned: overflow reported, ``s x s``
     samples averaged per pixel."""
     # one pass and no temporaries: a sum is finite only if every value is (or it overflows,
@@ -576,4 +576,4 @@ def render_each(system, scene, shape=None, *, mode="intensity", window=None, ove
     geo = _Geometry(system, em, shape, region, oversample, terms, footprint, margin)
     with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
         img = _render_numpy(geo, mode, em.group[geo.index], n_groups)
-    return _checked_image(img, geo, mode, oversample)
+    return _checked_image(img, oversample)
