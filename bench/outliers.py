@@ -40,13 +40,12 @@ import table2  # noqa: E402
 
 def classify(rows, label):
     """One dict per outlier of ``label`` among the CSV rows of one frame (all rows of that seed)."""
-    import ipicl
-    from ipicl import presets
     from ipicl.fit import FitSettings, _Problem, snippet_window
     from ipicl.frame import _background
 
-    system = presets.bubble_tank()
     r0 = rows[0]
+    # CSVs written before table2.py's --system are of the bubble preset
+    system = table2.system_for(r0.get("system", "bubble_tank"))
     shape = (int(r0["rows"]), int(r0["cols"]))
     seed, noise_var = int(r0["seed"]), float(r0["noise_var"])
     if r0["brightness"] != "physical" or not noise_var > 0:

@@ -1,9 +1,12 @@
 """Paper table 2 protocol: dense frames of 20 particles, FFT+BB against the frame inverse problem.
 
 Usage: python bench/table2.py [--frames 10] [--workers 2] [--noise-var 0.1] [--shape 560 560]
-[--brightness physical|equal] [--settings '{"polish": false}'] [--out-dir bench/results]
+[--brightness physical|equal] [--system bubble_tank] [--settings '{"polish": false}']
+[--out-dir bench/results]
 
-Frames from ``ipicl.synth.dense_frame`` (bubble preset, 20 particles, d in [20, 300] um, z in
+Frames from ``ipicl.synth.dense_frame`` (bubble preset by default, ``--system`` another:
+``NAME[@DEG]``, a preset of ``ipicl.presets`` or an optical-system TOML file, with its scattering
+angle replaced by DEG degrees where given, e.g. ``single_lens@60`` for droplets in air; 20 particles, d in [20, 300] um, z in
 [1, 8] mm, source density about 0.27, noise of ``synth.add_noise``; ``--brightness equal``
 scales every PI to the same peak, see ``synth.dense_frame``). Boxes: ground truth plus
 errors uniform in +-1 px (centre and diameter), the same draws times 5 for +-5 px; FFT+BB uses the
@@ -42,6 +45,19 @@ PAPER = {"FFT+BB (+-1 px)": "(6.45, 6.45), 81.4, 34.4, 25 outliers",
 SHAPE = (560, 560)
 
 
+def system_for(spec="bubble_tank"):
+    """The optical system ``NAME[@DEG]`` of a run: a preset's name or an optical-system TOML file,
+    its scattering angle replaced by DEG degrees where given."""
+    import dataclasses
+    import math
+
+    from ipicl import presets, systemfile
+
+    name, _, deg = spec.partition("@")
+    system = getattr(presets, name)() if name in presets.__all__ else systemfile.load_system(name)
+    return dataclasses.replace(system, scattering_angle=math.radians(float(deg))) if deg else system
+
+
 def make_frame(system, n, shape, seed, noise_var, brightness="physical"):
     """The benchmark's frame for ``seed``; the plots re-render frames with this very call."""
     from ipicl import synth
@@ -64,11 +80,11 @@ def truth_boxes(system, truth, shape, err, scale):
 
 
 def run_frame(args):
-    seed, noise_var, n, shape, settings, brightness = args
+    seed, noise_var, n, shape, settings, brightness, spec = args
     import ipicl
-    from ipicl import presets, synth
+    from ipicl import synth
 
-    system = presets.bubble_tank()
+    system = system_for(spec)
     img, truth = make_frame(system, n, shape, seed, noise_var, brightness)
     err = box_errors(seed, n)
     out = dict(truth=np.c_[truth.x, truth.y, truth.z, truth.d], ioa=synth.cumulative_ioa(system, truth, shape),
@@ -98,17 +114,17 @@ def write_particles(path, jobs, frames):
     cols = ["seed", "particle", "x", "y", "z", "d", "ioa", "fft_d"]
     for tag in ("inv1", "inv5"):
         cols += [f"{tag}_{k}" for k in ("x", "y", "z", "d", "status", "ux", "uy", "uz", "ud")]
-    cols += ["density", "rows", "cols", "noise_var", "brightness"]
+    cols += ["density", "rows", "cols", "noise_var", "brightness", "system"]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
-        for (seed, noise_var, _, shape, _, brightness), f in zip(jobs, frames):
+        for (seed, noise_var, _, shape, _, brightness, spec), f in zip(jobs, frames):
             for i, t in enumerate(f["truth"]):
                 row = [seed, i, *(f"{v:.9g}" for v in t), f"{f['ioa'][i]:.6g}", f"{f['FFT+BB (+-1 px)'][0][i, 3]:.9g}"]
                 for label in ("InvP (+-1 px)", "InvP (+-5 px)"):
                     row += [f"{v:.9g}" for v in f[label][0][i]] + [f["status"][label][i]]
                     row += [f"{v:.9g}" for v in f["uncertainty"][label][i]]
-                row += [f"{f['density']:.6g}", shape[0], shape[1], noise_var, brightness]
+                row += [f"{f['density']:.6g}", shape[0], shape[1], noise_var, brightness, spec]
                 w.writerow(row)
 
 
@@ -122,12 +138,15 @@ def main():
     parser.add_argument("--shape", type=int, nargs=2, default=SHAPE, metavar=("ROWS", "COLS"))
     parser.add_argument("--brightness", choices=("physical", "equal"), default="physical",
                         help="PI brightness of the synthetic frames (synth.dense_frame)")
+    parser.add_argument("--system", default="bubble_tank", help="NAME[@DEG]: a preset or a system TOML file, "
+                        "and the scattering angle (degrees) to put in it")
     parser.add_argument("--settings", type=json.loads, default={}, help="JSON object of ipicl.fit_frame keywords")
     parser.add_argument("--out-dir", default=str(ROOT / "bench" / "results"))
     args = parser.parse_args()
     shape = tuple(args.shape)
     t0 = time.perf_counter()
-    jobs = [(args.seed + 10 * i, args.noise_var, args.particles, shape, args.settings, args.brightness)
+    system_for(args.system)
+    jobs = [(args.seed + 10 * i, args.noise_var, args.particles, shape, args.settings, args.brightness, args.system)
             for i in range(args.frames)]
     with ProcessPoolExecutor(args.workers) as ex:
         frames = list(ex.map(run_frame, jobs))
@@ -136,7 +155,7 @@ def main():
     ioa = np.concatenate([f["ioa"] for f in frames])
     labels = list(PAPER)
     lines = [
-        "# Table 2 protocol: dense frames (bubble preset)",
+        f"# Table 2 protocol: dense frames ({'bubble preset' if args.system == 'bubble_tank' else args.system})",
         "",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         # quoted: the recorded command must re-run as is, JSON settings included

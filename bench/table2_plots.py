@@ -40,7 +40,7 @@ def read_particles(path):
     cols = {}
     for key in rows[0]:
         vals = [r[key] for r in rows]
-        text = key.endswith("status") or key == "brightness"
+        text = key.endswith("status") or key in ("brightness", "system")
         cols[key] = np.array(vals) if text else np.array(vals, dtype=float)
     return cols
 
@@ -90,9 +90,8 @@ def fig19(p, path, plt):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
 
-    from ipicl import presets
-
-    system = presets.bubble_tank()
+    # CSVs written before table2.py's --system are of the bubble preset
+    system = table2.system_for(str(p["system"][0]) if "system" in p else "bubble_tank")
     seeds = np.unique(p["seed"])
     mean_ioa = [p["ioa"][p["seed"] == s].mean() for s in seeds]
     chosen = [seeds[i] for i in np.argsort(mean_ioa)[::-1][:2]]
