@@ -6,9 +6,10 @@ Usage: python bench/table2.py [--frames 10] [--workers 2] [--noise-var 0.1] [--s
 
 Frames from ``ipicl.synth.dense_frame`` (bubble preset by default, ``--system`` another:
 ``NAME[@DEG]``, a preset of ``ipicl.presets`` or an optical-system TOML file, with its scattering
-angle replaced by DEG degrees where given, e.g. ``single_lens@60`` for droplets in air; 20 particles, d in [20, 300] um, z in
-[1, 8] mm, source density about 0.27, noise of ``synth.add_noise``; ``--brightness equal``
-scales every PI to the same peak, see ``synth.dense_frame``). Boxes: ground truth plus
+angle replaced by DEG degrees where given, e.g. ``single_lens@60`` for droplets in air; 20
+particles, d in [20, 300] um, z in [1, 8] mm, source density about 0.27, noise of
+``synth.add_noise``; ``--brightness equal`` scales every PI to the same peak, see
+``synth.dense_frame``). Boxes: ground truth plus
 errors uniform in +-1 px (centre and diameter), the same draws times 5 for +-5 px; FFT+BB uses the
 +-1 px boxes. Reported: median |error| of x, y, z, d, d outliers (> 10 um), improvement factors,
 wall time per frame (one core per worker), and the error against cumulative IoA (fig. 18).
