@@ -55,7 +55,10 @@ def bubble_tank(**overrides):
 def single_lens(**overrides):
     """The single-lens validation case of the paper (section 3.3): f = 105 mm, f/4, sensor at 200 mm, air.
 
-    The focal plane is then 221.05 mm in front of the lens. Droplets in air (m = 1.333) at 90 deg.
+    The focal plane is then 221.05 mm in front of the lens. Droplets in air (m = 1.333) at 90 deg,
+    where a water droplet shows one glare point (reflection; refraction reaches at most 83 deg):
+    its PI has no fringes and a fit reports ``no_fringes``. For droplet sizing pass a forward
+    angle, e.g. ``single_lens(scattering_angle=math.radians(60))``.
 
     Returns
     -------
