@@ -38,6 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 import _host  # noqa: E402
 
+# the preset of each medium (bench/table2.py's --system names), its scattering angle replaced
+PRESET = {"bubble": "bubble_tank", "droplet": "single_lens"}
 ANGLES_DEG = {
     "bubble": (30, 45, 60, 70, 80, 90, 99, 110, 130, 150),
     "droplet": (20, 30, 45, 60, 70, 80, 90, 120, 138, 140, 150, 160),
@@ -46,20 +48,14 @@ SHAPE = (200, 200)
 SEED = 20261218
 
 
-def system_for(medium, deg):
-    from ipicl import presets
-
-    preset = presets.bubble_tank if medium == "bubble" else presets.single_lens
-    return preset(scattering_angle=math.radians(deg))
-
-
 def child(medium, deg, n, noise_var):
     """Fit the angle's particles with the ``ipicl`` on ``sys.path``; print the results as JSON."""
     import ipicl
     from ipicl import fit
     from ipicl.scattering import emitter_table
+    from table2 import system_for
 
-    system = system_for(medium, deg)
+    system = system_for(f"{PRESET[medium]}@{deg:g}")
     rng = np.random.default_rng([SEED, int(round(10 * deg))])
     rows = []
     for _ in range(n):

@@ -47,10 +47,6 @@ def child(seed, scale, workers, noise_var):
                       "outliers": int(np.sum(d_err > 10e-6)), "source": str(Path(ipicl.__file__).parent)}))
 
 
-def run(code, seed, scale, workers, noise_var):
-    return _host.run_in_checkout(code, __file__, ["--child", seed, scale, workers, noise_var])
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--code", nargs="+", default=[str(ROOT)], help="checkouts to time (default: this one)")
@@ -67,7 +63,8 @@ def main(argv=None):
     for scale in args.scales:
         for f in range(args.frames):
             seed = args.seed + 10 * f
-            got = [run(c, seed, scale, args.workers, args.noise_var) for c in args.code]
+            got = [_host.run_in_checkout(c, __file__, ["--child", seed, scale, args.workers, args.noise_var])
+                   for c in args.code]
             ref = np.array(got[0]["xyzd"])
             diffs = [float(np.max(np.abs(np.array(g["xyzd"]) - ref) / np.abs(ref))) for g in got]
             for k, g in enumerate(got):
