@@ -22,7 +22,9 @@ Starting from a detection box:
    local minima one fringe-phase period apart in d (0.36 um for the bubble preset), so a scan over d
    at that resolution picks the start. The default functional is the least-squares residual
    (``mismatch.residual_mismatch``): for white pixel noise its minimum is the maximum-likelihood
-   estimate and its differences are likelihood ratios;
+   estimate and its differences are likelihood ratios. From a box, y is first scanned over its
+   interval on a half-speckle grid (``y_scan``): where PIs overlap, their cross-interference
+   makes the residual's basin in y a speckle wide, narrower than stage 1 places it;
 6. fringe branches: along the valley, neighbouring branches (d +- k periods, z shifted with it)
    fit almost equally well, and which one is right is decided only by the PI's size, i.e. by
    noise-limited information. Each neighbour is fitted locally, weighted by its likelihood
@@ -104,6 +106,13 @@ class FitSettings:
     lattice : bool
         Residual polish: start from the best point of a (z, d) lattice scan over the whole z
         interval (branches of the fringe phase), not only from stage 1's z.
+    y_scan : bool
+        Residual polish from a box: first scan y over its interval on a grid of half a speckle
+        (:func:`_speckle_step`) and start every basin from the best y. Where PIs overlap, the
+        cross-interference makes the residual's basin in y only a speckle wide (about 6 um for
+        the presets), while the fringe-free ``P_pos`` and the phase-free residual barely see y
+        there: without the scan, table-2 droplets from +-5 px boxes kept a y 2 px off and were
+        sized tens of um small (docs/fitting.md).
     branches : int
         Neighbouring fringe branches fitted on each side of the best one (residual polish). 0: none.
     branch_dchi2 : float
@@ -159,6 +168,7 @@ class FitSettings:
     polish_functional: str = "residual"
     polish_local: str = "lm"
     lattice: bool = True
+    y_scan: bool = True
     branches: int = 1
     branch_dchi2: float = 4.0
     estimate: str = "map"
@@ -205,6 +215,8 @@ class FitSettings:
                      "polish_evals"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if not isinstance(self.y_scan, (bool, np.bool_)):
+            raise ValueError(f"y_scan must be True or False, got {self.y_scan!r}")
         if self.ensemble < 0:
             raise ValueError(f"ensemble must be >= 0, got {self.ensemble!r}")
         if not 0 <= self.polish_scan_um <= 50:
@@ -943,6 +955,39 @@ def _valley_diameters(prob, st, p, known):
     return out[:st.grid_candidates]
 
 
+def _speckle_step(system, z):
+    """Half the lateral speckle size in the object, ``lambda B_1(z) / (2 D_a)`` (m), at depth z.
+
+    Two overlapping PIs interfere with a phase that turns by 2 pi when one particle moves by
+    about a speckle, ``lambda B_1 / D_a`` (the lens's resolution in the reduced object
+    distance), so the residual's basin in a particle's place is that narrow.
+    """
+    return 0.5 * system.wavelength * float(system.b1(z)) / system.aperture_diameter
+
+
+def _scan_y(prob, p, starts):
+    """``p`` (x, y, z, d) with the y of the lowest residual on a half-speckle grid over the y
+    interval (p's own y among the trials), and ``starts`` each moved to that y where it lowers
+    its residual.
+
+    y does not turn the fringe phase (the glare points lie along x), so one scan at p's x, z
+    and d finds the basin for every start; a start from the phase-free search keeps its own y
+    where that is better.
+    """
+    lo, hi = prob.lower[1], prob.upper[1]
+    n = int(np.ceil((hi - lo) / _speckle_step(prob.system, p[2]))) + 1
+    ys = np.r_[np.linspace(lo, hi, max(n, 2)), p[1]]
+    trials = np.repeat(p[None], ys.size, axis=0)
+    trials[:, 1] = ys
+    y = float(ys[int(np.argmin(prob.p_residual_many(trials)))])
+    if not starts:
+        return np.r_[p[0], y, p[2:]], []
+    moved = [np.r_[q[0], y, q[2:]] for q in starts]
+    vals = prob.p_residual_many(np.array(list(starts) + moved)).reshape(2, -1)
+    return np.r_[p[0], y, p[2:]], [m if v_m < v_q else np.asarray(q, float)
+                                   for q, m, v_q, v_m in zip(starts, moved, *vals)]
+
+
 def _fringe_period(system, d):
     """Change of d (m) that turns the fringe phase by one period (relative glare-point phase).
 
@@ -1309,6 +1354,8 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             if st.phase_free:
                 others += _phase_free_candidates(prob, st, [prob.x_box, prob.y0, prob.z0],
                                                  shift=int(np.ceil(prob.u)))
+            if st.y_scan:
+                p2, others = _scan_y(prob, p2, others)
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]
