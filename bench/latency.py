@@ -2,12 +2,12 @@
 more checkouts of the code side by side.
 
 Usage: python bench/latency.py [--code DIR ...] [--frames 10] [--scales 1 5] [--workers 2]
-[--noise-var 0.001] [--out bench/results/latency.md]
+[--noise-var 0.001] [--system bubble_tank] [--out bench/results/latency.md]
 
 Each (frame, box uncertainty) is fitted by every ``--code`` checkout (default: this one) in turn,
 each in a fresh process that imports ``ipicl`` from that checkout, so the checkouts meet the
 same machine load; the frames and boxes are those of ``bench/table2.py`` (its seeds, its box
-error draws). This is the issue's latency measure: a user waiting for one 20-particle frame,
+error draws, its ``--system NAME[@DEG]``). This is the issue's latency measure: a user waiting for one 20-particle frame,
 the clusters shared out to ``--workers`` processes. Reported per frame: each checkout's wall
 seconds (process start-up excluded, worker start-up included) and the largest relative
 difference of x, y, z, d against the first checkout (0 where the schedules give the same
@@ -29,13 +29,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 import _host  # noqa: E402
 
 
-def child(seed, scale, workers, noise_var):
-    """Fit one frame with the ``ipicl`` on ``sys.path``; print wall seconds and x, y, z, d as JSON."""
+def child(seed, scale, workers, noise_var, spec):
+    """Fit one frame of the system ``spec`` with the ``ipicl`` on ``sys.path``; print wall
+    seconds and x, y, z, d as JSON."""
     import table2
     import ipicl
-    from ipicl import presets
 
-    system = presets.bubble_tank()
+    system = table2.system_for(spec)
     img, truth = table2.make_frame(system, 20, table2.SHAPE, seed, noise_var)
     boxes = table2.truth_boxes(system, truth, table2.SHAPE, table2.box_errors(seed, 20), scale)
     t0 = time.perf_counter()
@@ -55,6 +55,7 @@ def main(argv=None):
     parser.add_argument("--scales", type=float, nargs="+", default=[1.0, 5.0])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--noise-var", type=float, default=0.001)
+    parser.add_argument("--system", default="bubble_tank", help="NAME[@DEG], as bench/table2.py")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "latency.md"))
     args = parser.parse_args(argv)
     t_all = time.perf_counter()
@@ -63,7 +64,8 @@ def main(argv=None):
     for scale in args.scales:
         for f in range(args.frames):
             seed = args.seed + 10 * f
-            got = [_host.run_in_checkout(c, __file__, ["--child", seed, scale, args.workers, args.noise_var])
+            got = [_host.run_in_checkout(c, __file__, ["--child", seed, scale, args.workers, args.noise_var,
+                                                               args.system])
                    for c in args.code]
             ref = np.array(got[0]["xyzd"])
             diffs = [float(np.max(np.abs(np.array(g["xyzd"]) - ref) / np.abs(ref))) for g in got]
@@ -78,7 +80,7 @@ def main(argv=None):
              f"- host: {_host.cpu_name()}, {os.cpu_count()} cores; `fit_frame(..., workers={args.workers})`, "
              f"numpy float64 forward model; total {(time.perf_counter() - t_all) / 60:.1f} min",
              f"- {args.frames} frames x 20 particles (bench/table2.py seeds from {args.seed}), noise variance "
-             f"{args.noise_var:g}; each frame fitted by each checkout in turn, each in a fresh process",
+             f"{args.noise_var:g}, system {args.system}; each frame fitted by each checkout in turn, each in a fresh process",
              "- checkouts: " + ", ".join(f"`{n}` ({c})" for n, c in zip(names, args.code)), "",
              _host.row("frame", "box", *(f"{n} (s)" for n in names), *(f"max rel diff {n}" for n in names[1:]),
                  "d outliers"),
@@ -94,7 +96,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 6 and sys.argv[1] == "--child":
-        child(int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]))
+    if len(sys.argv) == 7 and sys.argv[1] == "--child":
+        child(int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]), sys.argv[6])
     else:
         main()
