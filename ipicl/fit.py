@@ -24,7 +24,8 @@ Starting from a detection box:
    (``mismatch.residual_mismatch``): for white pixel noise its minimum is the maximum-likelihood
    estimate and its differences are likelihood ratios. From a box, y is first scanned over its
    interval on a half-speckle grid (``y_scan``): where PIs overlap, their cross-interference
-   makes the residual's basin in y a speckle wide, narrower than stage 1 places it;
+   makes the residual's basin in y a speckle wide, narrower than stage 1 places it; then x,
+   at four fringe phases per x (``x_scan``);
 6. fringe branches: along the valley, neighbouring branches (d +- k periods, z shifted with it)
    fit almost equally well, and which one is right is decided only by the PI's size, i.e. by
    noise-limited information. Each neighbour is fitted locally, weighted by its likelihood
@@ -113,6 +114,9 @@ class FitSettings:
         the presets), while the fringe-free ``P_pos`` and the phase-free residual barely see y
         there: without the scan, table-2 droplets from +-5 px boxes kept a y 2 px off and were
         sized tens of um small (docs/fitting.md).
+    x_scan : bool
+        Then the same in x, at four fringe phases (quarter periods of d) per x: x moves the
+        fringes with the disc, so the best x depends on the fringe phase.
     branches : int
         Neighbouring fringe branches fitted on each side of the best one (residual polish). 0: none.
     branch_dchi2 : float
@@ -169,6 +173,7 @@ class FitSettings:
     polish_local: str = "lm"
     lattice: bool = True
     y_scan: bool = True
+    x_scan: bool = True
     branches: int = 1
     branch_dchi2: float = 4.0
     estimate: str = "map"
@@ -215,8 +220,9 @@ class FitSettings:
                      "polish_evals"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        if not isinstance(self.y_scan, (bool, np.bool_)):
-            raise ValueError(f"y_scan must be True or False, got {self.y_scan!r}")
+        for name in ("y_scan", "x_scan"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.ensemble < 0:
             raise ValueError(f"ensemble must be >= 0, got {self.ensemble!r}")
         if not 0 <= self.polish_scan_um <= 50:
@@ -988,6 +994,25 @@ def _scan_y(prob, p, starts):
                                    for q, m, v_q, v_m in zip(starts, moved, *vals)]
 
 
+def _scan_x(prob, p):
+    """``p`` (x, y, z, d) moved to the lowest residual on a half-speckle grid of x over its
+    interval, each x at four fringe phases (d + k period / 4, k < 4), p itself among the trials.
+
+    The glare points lie along x, so x moves the fringes with the disc and the fringe phase
+    that fits depends on x: a scan of x alone would put the disc where the fringes of the
+    start's d line up.
+    """
+    lo, hi = prob.lower, prob.upper
+    n = int(np.ceil((hi[0] - lo[0]) / _speckle_step(prob.system, p[2]))) + 1
+    per = _fringe_period(prob.system, p[3]) or 0.0
+    xs = np.linspace(lo[0], hi[0], max(n, 2))
+    ds = np.clip(p[3] + (per / 4) * np.arange(4 if per else 1), lo[3], hi[3])
+    trials = np.repeat(p[None], xs.size * ds.size + 1, axis=0)
+    trials[:-1, 0] = np.repeat(xs, ds.size)
+    trials[:-1, 3] = np.tile(ds, xs.size)
+    return trials[int(np.argmin(prob.p_residual_many(trials)))].copy()
+
+
 def _fringe_period(system, d):
     """Change of d (m) that turns the fringe phase by one period (relative glare-point phase).
 
@@ -1356,6 +1381,8 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                                                  shift=int(np.ceil(prob.u)))
             if st.y_scan:
                 p2, others = _scan_y(prob, p2, others)
+            if st.x_scan:
+                p2 = _scan_x(prob, p2)
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]
