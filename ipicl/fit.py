@@ -24,8 +24,8 @@ Starting from a detection box:
    (``mismatch.residual_mismatch``): for white pixel noise its minimum is the maximum-likelihood
    estimate and its differences are likelihood ratios. From a box, y is first scanned over its
    interval on a half-speckle grid (``y_scan``): where PIs overlap, their cross-interference
-   makes the residual's basin in y a speckle wide, narrower than stage 1 places it; then x,
-   at four fringe phases per x (``x_scan``);
+   makes the residual's basin in y a speckle wide, narrower than stage 1 places it; then, for
+   wide boxes, x at four fringe phases per x (``x_scan``);
 6. fringe branches: along the valley, neighbouring branches (d +- k periods, z shifted with it)
    fit almost equally well, and which one is right is decided only by the PI's size, i.e. by
    noise-limited information. Each neighbour is fitted locally, weighted by its likelihood
@@ -114,9 +114,12 @@ class FitSettings:
         the presets), while the fringe-free ``P_pos`` and the phase-free residual barely see y
         there: without the scan, table-2 droplets from +-5 px boxes kept a y 2 px off and were
         sized tens of um small (docs/fitting.md).
-    x_scan : bool
+    x_scan : {"auto", True, False}
         Then the same in x, at four fringe phases (quarter periods of d) per x: x moves the
-        fringes with the disc, so the best x depends on the fringe phase.
+        fringes with the disc, so the best x depends on the fringe phase. ``"auto"`` (default):
+        for box uncertainties of at least ``WIDE_BOX_PX`` only; with +-1 px boxes it made as
+        many table-2 outliers as it fixed, and lost two clustered bubbles of the tests
+        (docs/fitting.md).
     branches : int
         Neighbouring fringe branches fitted on each side of the best one (residual polish). 0: none.
     branch_dchi2 : float
@@ -173,7 +176,7 @@ class FitSettings:
     polish_local: str = "lm"
     lattice: bool = True
     y_scan: bool = True
-    x_scan: bool = True
+    x_scan: object = "auto"
     branches: int = 1
     branch_dchi2: float = 4.0
     estimate: str = "map"
@@ -206,8 +209,6 @@ class FitSettings:
             raise ValueError(f"polish_functional must be 'residual' or 'ssim', got {self.polish_functional!r}")
         if self.polish_local not in ("nlopt", "lm"):
             raise ValueError(f"polish_local must be 'nlopt' or 'lm', got {self.polish_local!r}")
-        if not (isinstance(self.wide_box_search, bool) or self.wide_box_search == "auto"):
-            raise ValueError(f"wide_box_search must be 'auto', True or False, got {self.wide_box_search!r}")
         if self.estimate not in ("mean", "map"):
             raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
         if not (np.isfinite(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
@@ -220,9 +221,11 @@ class FitSettings:
                      "polish_evals"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("y_scan", "x_scan"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.y_scan, (bool, np.bool_)):
+            raise ValueError(f"y_scan must be True or False, got {self.y_scan!r}")
+        for name in ("wide_box_search", "x_scan"):
+            if not (isinstance(getattr(self, name), bool) or getattr(self, name) == "auto"):
+                raise ValueError(f"{name} must be 'auto', True or False, got {getattr(self, name)!r}")
         if self.ensemble < 0:
             raise ValueError(f"ensemble must be >= 0, got {self.ensemble!r}")
         if not 0 <= self.polish_scan_um <= 50:
@@ -1381,7 +1384,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                                                  shift=int(np.ceil(prob.u)))
             if st.y_scan:
                 p2, others = _scan_y(prob, p2, others)
-            if st.x_scan:
+            if prob.u >= WIDE_BOX_PX if st.x_scan == "auto" else st.x_scan:
                 p2 = _scan_x(prob, p2)
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)

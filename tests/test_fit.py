@@ -114,6 +114,8 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(polish_local="newton"), "polish_local"),
     (dict(wide_box_search="yes"), "wide_box_search"),
     (dict(wide_box_search=1), "wide_box_search"),
+    (dict(x_scan="yes"), "x_scan"),
+    (dict(y_scan=1), "y_scan"),
 ])
 def test_bad_inputs(kwargs, match):
     system = presets.bubble_tank()
@@ -349,8 +351,9 @@ def test_small_pi_whose_spectrum_is_flat_is_sized_by_the_valley_scan():
     p = np.array([prob.x0, prob.y0, z, found[0]])
     valley = _valley_diameters(prob, st, p, found)
     assert min(abs(v - d) for _, v in valley) < 5e-6
-    without = fit_particle(img, system, box, box_uncertainty_px=5.0, wide_box_search=False)
-    fit = fit_particle(img, system, box, box_uncertainty_px=5.0)
+    # the x scan (on for wide boxes) finds this one as well: off in both, to see the valley scan
+    without = fit_particle(img, system, box, box_uncertainty_px=5.0, wide_box_search=False, x_scan=False)
+    fit = fit_particle(img, system, box, box_uncertainty_px=5.0, x_scan=False)
     assert abs(without.d - d) > 10e-6
     assert abs(fit.d - d) < 3e-6
     assert abs(fit.x - x) < system.object_pixel_size
