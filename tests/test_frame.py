@@ -494,9 +494,12 @@ def test_particle_a_cluster_leaves_unexplained_is_searched_again_from_its_box():
     assert [0, 1, 2, 3, 4] in res.clusters and len(res.timings["restarts"]) == 1
     d_err = np.abs(res.particles.d - sub.d)
     assert np.all(d_err[[0, 2, 4]] < 3e-6), d_err * 1e6
-    # a cluster alone is no evidence that the model explains the frame: no restarts then
+    # the cluster alone, without the five isolated ones: until the x scan (2026-12-18) its fits
+    # left the typical particle unexplained and the gate kept the restarts off; with it they
+    # explain it, the gate opens (the gate itself: test_chi_square_excess_is_about_zero_...) and the three
+    # large bubbles come out as well
     alone = ipicl.fit_frame(img, system, boxes[:5], box_uncertainty_px=5.0)
-    assert alone.timings["restarts"] == []
+    assert np.all(np.abs(alone.particles.d - sub.d[:5])[[0, 2, 4]] < 3e-6)
 
 
 @pytest.mark.slow
