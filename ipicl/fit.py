@@ -118,7 +118,7 @@ class FitSettings:
         Then the same in x, at four fringe phases (quarter periods of d) per x: x moves the
         fringes with the disc, so the best x depends on the fringe phase. ``"auto"`` (default):
         for box uncertainties of at least ``WIDE_BOX_PX`` only; with +-1 px boxes it made as
-        many table-2 outliers as it fixed, and lost two clustered bubbles of the tests
+        many table-2 outliers as it fixed, and worsened two clustered bubbles of the tests
         (docs/fitting.md).
     branches : int
         Neighbouring fringe branches fitted on each side of the best one (residual polish). 0: none.
