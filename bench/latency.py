@@ -7,8 +7,8 @@ Usage: python bench/latency.py [--code DIR ...] [--frames 10] [--scales 1 5] [--
 Each (frame, box uncertainty) is fitted by every ``--code`` checkout (default: this one) in turn,
 each in a fresh process that imports ``ipicl`` from that checkout, so the checkouts meet the
 same machine load; the frames and boxes are those of ``bench/table2.py`` (its seeds, its box
-error draws, its ``--system NAME[@DEG]``). This is the issue's latency measure: a user waiting for one 20-particle frame,
-the clusters shared out to ``--workers`` processes. Reported per frame: each checkout's wall
+error draws, its ``--system NAME[@DEG]``). This is the issue's latency measure: a user
+waiting for one 20-particle frame, the clusters shared out to ``--workers`` processes. Reported per frame: each checkout's wall
 seconds (process start-up excluded, worker start-up included) and the largest relative
 difference of x, y, z, d against the first checkout (0 where the schedules give the same
 answer); then the medians, their ratio and the frames within 30 s.
@@ -80,7 +80,8 @@ def main(argv=None):
              f"- host: {_host.cpu_name()}, {os.cpu_count()} cores; `fit_frame(..., workers={args.workers})`, "
              f"numpy float64 forward model; total {(time.perf_counter() - t_all) / 60:.1f} min",
              f"- {args.frames} frames x 20 particles (bench/table2.py seeds from {args.seed}), noise variance "
-             f"{args.noise_var:g}, system {args.system}; each frame fitted by each checkout in turn, each in a fresh process",
+             f"{args.noise_var:g}, system {args.system}; each frame fitted by each checkout in turn, "
+             "each in a fresh process",
              "- checkouts: " + ", ".join(f"`{n}` ({c})" for n, c in zip(names, args.code)), "",
              _host.row("frame", "box", *(f"{n} (s)" for n in names), *(f"max rel diff {n}" for n in names[1:]),
                  "d outliers"),

@@ -719,15 +719,17 @@ def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
     return lower + span * s, f
 
 
-#: Box uncertainty (pixels) from which ``wide_box_search="auto"`` searches far from the box.
+#: Box uncertainty (pixels) from which the ``"auto"`` settings (``wide_box_search``,
+#: ``x_scan``) are on.
 WIDE_BOX_PX = 2.0
 
 
-def _wide_box(prob, st):
-    """Whether the searches for a start far from the box run (``FitSettings.wide_box_search``)."""
-    if st.wide_box_search == "auto":
+def _wide_box(prob, setting):
+    """Whether an ``"auto"``/True/False setting for wide boxes (``FitSettings.wide_box_search``,
+    ``FitSettings.x_scan``) is on for this problem's box uncertainty."""
+    if setting == "auto":
         return prob.u >= WIDE_BOX_PX
-    return bool(st.wide_box_search)
+    return bool(setting)
 
 
 #: Most branches the residual polish walks on past ``branches + 3`` per side while each is the
@@ -974,6 +976,13 @@ def _speckle_step(system, z):
     return 0.5 * system.wavelength * float(system.b1(z)) / system.aperture_diameter
 
 
+def _speckle_grid(prob, k, z):
+    """Values of parameter ``k`` (0: x, 1: y) over its interval, at most half a speckle apart
+    (:func:`_speckle_step` at depth z), both ends included."""
+    lo, hi = prob.lower[k], prob.upper[k]
+    return np.linspace(lo, hi, max(int(np.ceil((hi - lo) / _speckle_step(prob.system, z))) + 1, 2))
+
+
 def _scan_y(prob, p, starts):
     """``p`` (x, y, z, d) with the y of the lowest residual on a half-speckle grid over the y
     interval (p's own y among the trials), and ``starts`` each moved to that y where it lowers
@@ -983,9 +992,7 @@ def _scan_y(prob, p, starts):
     and d finds the basin for every start; a start from the phase-free search keeps its own y
     where that is better.
     """
-    lo, hi = prob.lower[1], prob.upper[1]
-    n = int(np.ceil((hi - lo) / _speckle_step(prob.system, p[2]))) + 1
-    ys = np.r_[np.linspace(lo, hi, max(n, 2)), p[1]]
+    ys = np.r_[_speckle_grid(prob, 1, p[2]), p[1]]
     trials = np.repeat(p[None], ys.size, axis=0)
     trials[:, 1] = ys
     y = float(ys[int(np.argmin(prob.p_residual_many(trials)))])
@@ -1005,11 +1012,9 @@ def _scan_x(prob, p):
     that fits depends on x: a scan of x alone would put the disc where the fringes of the
     start's d line up.
     """
-    lo, hi = prob.lower, prob.upper
-    n = int(np.ceil((hi[0] - lo[0]) / _speckle_step(prob.system, p[2]))) + 1
     per = _fringe_period(prob.system, p[3]) or 0.0
-    xs = np.linspace(lo[0], hi[0], max(n, 2))
-    ds = np.clip(p[3] + (per / 4) * np.arange(4 if per else 1), lo[3], hi[3])
+    xs = _speckle_grid(prob, 0, p[2])
+    ds = np.clip(p[3] + (per / 4) * np.arange(4 if per else 1), prob.lower[3], prob.upper[3])
     trials = np.repeat(p[None], xs.size * ds.size + 1, axis=0)
     trials[:-1, 0] = np.repeat(xs, ds.size)
     trials[:-1, 3] = np.tile(ds, xs.size)
@@ -1228,7 +1233,7 @@ def _polish_residual(prob, st, p2, alternatives=()):
     n_eff = max(prob.obs.size - 6, 1)
     if period and st.branches > 0:
         budget = max(10, st.polish_evals // 2)
-        descent = _BRANCH_DESCENT if _wide_box(prob, st) else 0
+        descent = _BRANCH_DESCENT if _wide_box(prob, st.wide_box_search) else 0
         f_low = min(f for _, f in cands)
         for sgn in (-1.0, 1.0):
             prev, step = best_p, np.array([0, 0, 0, sgn * period])
@@ -1366,7 +1371,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             ds = [min(max(d * scale, prob.lower[3]), prob.upper[3]) for d in cands]
             p2 = np.r_[p1[:3], ds[0]]
             extra = [d for d in ds[1:] if abs(d - ds[0]) > 1e-6]
-            if _wide_box(prob, st):
+            if _wide_box(prob, st.wide_box_search):
                 # stage 1 placed the fringe-free disc for its own diameter: another diameter's x
                 # keeps that disc in place (table 2, +-5 px: 209 um bubbles sized 108 um, their
                 # true basin screened from the x of the wrong one, 30 um off)
@@ -1384,7 +1389,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                                                  shift=int(np.ceil(prob.u)))
             if st.y_scan:
                 p2, others = _scan_y(prob, p2, others)
-            if prob.u >= WIDE_BOX_PX if st.x_scan == "auto" else st.x_scan:
+            if _wide_box(prob, st.x_scan):
                 p2 = _scan_x(prob, p2)
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
