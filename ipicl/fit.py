@@ -25,7 +25,8 @@ Starting from a detection box:
    estimate and its differences are likelihood ratios. From a box, y is first scanned over its
    interval on a half-speckle grid (``y_scan``): where PIs overlap, their cross-interference
    makes the residual's basin in y a speckle wide, narrower than stage 1 places it; then, for
-   wide boxes, x at four fringe phases per x (``x_scan``);
+   wide boxes, x at four fringe phases per x (``x_scan``), and the same scans in a frame's refits
+   that screen the diameter basins again (``refit_scans``);
 6. fringe branches: along the valley, neighbouring branches (d +- k periods, z shifted with it)
    fit almost equally well, and which one is right is decided only by the PI's size, i.e. by
    noise-limited information. Each neighbour is fitted locally, weighted by its likelihood
@@ -120,6 +121,15 @@ class FitSettings:
         for box uncertainties of at least ``WIDE_BOX_PX`` only; with +-1 px boxes it made as
         many table-2 outliers as it fixed, and worsened two clustered bubbles of the tests
         (docs/fitting.md).
+    refit_scans : {"auto", True, False}
+        The same scans (as ``y_scan`` and ``x_scan`` say) in the refits from an estimate that
+        screen the diameter basins again (``refine_only`` with the re-screen: a frame's second
+        sweep, its doubtful particles' re-screens, the boundary pass). An estimate of the first
+        sweep, made with only the brighter neighbours in the model, can sit outside the
+        speckle-wide basin in y as a box start can. ``"auto"`` (default): for box uncertainties
+        of at least ``WIDE_BOX_PX`` only. Table 2 side by side (bench/results/latency_refit_scans_*.md):
+        +-5 px d outliers 20 -> 16 of 200 for droplets at 60 deg and 10 -> 10 for bubbles, for
+        4-11 % more time; with +-1 px boxes bubbles 15 -> 17 and droplets 10 -> 10, hence off there.
     branches : int
         Neighbouring fringe branches fitted on each side of the best one (residual polish). 0: none.
     branch_dchi2 : float
@@ -177,6 +187,7 @@ class FitSettings:
     lattice: bool = True
     y_scan: bool = True
     x_scan: object = "auto"
+    refit_scans: object = "auto"
     branches: int = 1
     branch_dchi2: float = 4.0
     estimate: str = "map"
@@ -223,7 +234,7 @@ class FitSettings:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if not isinstance(self.y_scan, (bool, np.bool_)):
             raise ValueError(f"y_scan must be True or False, got {self.y_scan!r}")
-        for name in ("wide_box_search", "x_scan"):
+        for name in ("wide_box_search", "x_scan", "refit_scans"):
             if not (isinstance(getattr(self, name), bool) or getattr(self, name) == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {getattr(self, name)!r}")
         if self.ensemble < 0:
@@ -720,13 +731,13 @@ def _levenberg_marquardt(prob, p0, lower, upper, maxeval, xtol):
 
 
 #: Box uncertainty (pixels) from which the ``"auto"`` settings (``wide_box_search``,
-#: ``x_scan``) are on.
+#: ``x_scan``, ``refit_scans``) are on.
 WIDE_BOX_PX = 2.0
 
 
 def _wide_box(prob, setting):
     """Whether an ``"auto"``/True/False setting for wide boxes (``FitSettings.wide_box_search``,
-    ``FitSettings.x_scan``) is on for this problem's box uncertainty."""
+    ``FitSettings.x_scan``, ``FitSettings.refit_scans``) is on for this problem's box uncertainty."""
     if setting == "auto":
         return prob.u >= WIDE_BOX_PX
     return bool(setting)
@@ -1019,6 +1030,16 @@ def _scan_x(prob, p):
     trials[:-1, 0] = np.repeat(xs, ds.size)
     trials[:-1, 3] = np.tile(ds, xs.size)
     return trials[int(np.argmin(prob.p_residual_many(trials)))].copy()
+
+
+def _place_scans(prob, st, p, starts):
+    """``p`` and ``starts`` after the y scan (``st.y_scan``) and then, for p, the x scan
+    (``st.x_scan``): the residual polish's starts, (p, starts)."""
+    if st.y_scan:
+        p, starts = _scan_y(prob, p, starts)
+    if _wide_box(prob, st.x_scan):
+        p = _scan_x(prob, p)
+    return p, starts
 
 
 def _fringe_period(system, d):
@@ -1341,6 +1362,8 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                 # not the phase-free basins: on 5 table-2 frames they changed no outlier here and
                 # cost a quarter of the frame's time (15 s of 67)
                 others = _starts_for(prob, p0, found)
+                if _wide_box(prob, st.refit_scans):
+                    p0, others = _place_scans(prob, st, p0, others)
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))
         if start is None:
             cands = _global_diameter(prob, st)
@@ -1387,10 +1410,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
             if st.phase_free:
                 others += _phase_free_candidates(prob, st, [prob.x_box, prob.y0, prob.z0],
                                                  shift=int(np.ceil(prob.u)))
-            if st.y_scan:
-                p2, others = _scan_y(prob, p2, others)
-            if _wide_box(prob, st.x_scan):
-                p2 = _scan_x(prob, p2)
+            p2, others = _place_scans(prob, st, p2, others)
             final, unc = _refine(prob, st, p2, alternatives=others)
             return _finish(prob, st, t0, initial, final, unc)
         x, y = p1[0], p1[1]

@@ -115,6 +115,7 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(wide_box_search="yes"), "wide_box_search"),
     (dict(wide_box_search=1), "wide_box_search"),
     (dict(x_scan="yes"), "x_scan"),
+    (dict(refit_scans=2), "refit_scans"),
     (dict(y_scan=1), "y_scan"),
 ])
 def test_bad_inputs(kwargs, match):

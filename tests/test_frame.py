@@ -594,16 +594,14 @@ def test_restart_sigma_sets_which_particles_are_restarted():
     assert len(low.timings["restarts"]) == 1
 
 
-@pytest.mark.parametrize("seed,i,scan", [(750, 14, "y_scan"), (740, 19, "x_scan")])
-def test_overlapped_droplet_from_a_wide_box_finds_its_basin_by_the_place_scans(seed, i, scan):
-    # table 2 with droplets (bench/table2.py --system single_lens@60, +-5 px boxes), the others
-    # at their truth: 750/14 (61 um under two others, IoA 0.65) kept a y 2 px off without the y
-    # scan, sized 29 um; 740/19 (88.6 um) needed the x scan too, sized 54 um with the y scan
-    # alone. Their cross-interference makes the residual's basin in x and y a speckle wide
+def _droplet_among_truth(seed, i):
+    """Table 2 with droplets (bench/table2.py --system single_lens@60, +-5 px boxes): particle
+    i's truth (x, y, z, d), its speckle step and its problem for given settings, every other
+    particle at its truth."""
     import dataclasses
     import math
 
-    from ipicl.fit import _scan_x, _scan_y, _solve, _speckle_step
+    from ipicl.fit import _speckle_step
 
     system = dataclasses.replace(presets.single_lens(), scattering_angle=math.radians(60))
     img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=seed, noise_var=0.001)
@@ -611,25 +609,57 @@ def test_overlapped_droplet_from_a_wide_box_finds_its_basin_by_the_place_scans(s
     err = 5 * np.random.default_rng(seed + 1).uniform(-1, 1, (20, 3))[i]
     box = ipicl.Box(b.x_px + err[0], b.y_px + err[1], b.d_px + err[2])
     window = snippet_window(img.shape, box, 5.0)
+    others = truth[[j for j in range(20) if j != i]]
+
+    def problem(st):
+        return _Problem(img, system, box, 5.0, st, background=_background(system, img.shape, window, others, st),
+                        window=window)
+
     true_p = np.array([truth.x[i], truth.y[i], truth.z[i], truth.d[i]])
+    return true_p, _speckle_step(system, truth.z[i]), problem
+
+
+@pytest.mark.parametrize("seed,i,scan", [(750, 14, "y_scan"), (740, 19, "x_scan")])
+def test_overlapped_droplet_from_a_wide_box_finds_its_basin_by_the_place_scans(seed, i, scan):
+    # 750/14 (61 um under two others, IoA 0.65) kept a y 2 px off without the y scan, sized
+    # 29 um; 740/19 (88.6 um) needed the x scan too, sized 54 um with the y scan alone. Their
+    # cross-interference makes the residual's basin in x and y a speckle wide
+    from ipicl.fit import _scan_x, _scan_y, _solve
+
+    true_p, step, problem = _droplet_among_truth(seed, i)
     with_scan = dict(y_scan=True, x_scan=scan == "x_scan")
     without = dict(with_scan, **{scan: False})
     fits = {}
     for name, kw in (("with", with_scan), ("without", without)):
         st = FitSettings(**kw)
-        bg = _background(system, img.shape, window, truth[[j for j in range(20) if j != i]], st)
-        prob = _Problem(img, system, box, 5.0, st, background=bg, window=window)
+        prob = problem(st)
         fits[name] = _solve(prob, st, 0.0)
-    step = _speckle_step(system, truth.z[i])
-    assert abs(fits["with"].d - truth.d[i]) < 1e-6
-    assert abs(fits["with"].y - truth.y[i]) < 2 * step
-    assert abs(fits["with"].x - truth.x[i]) < 2 * step
-    assert abs(fits["without"].d - truth.d[i]) > 10e-6
+    assert abs(fits["with"].d - true_p[3]) < 1e-6
+    assert abs(fits["with"].y - true_p[1]) < 2 * step
+    assert abs(fits["with"].x - true_p[0]) < 2 * step
+    assert abs(fits["without"].d - true_p[3]) > 10e-6
     # the scans never raise the residual: each grid holds the start itself, and a start keeps
     # its own y where that is better
     far = true_p + np.array([0, 30e-6, 0, 0])
     p, (start,) = _scan_y(prob, true_p, [far])
     assert prob.p_residual(p) <= prob.p_residual(true_p)
     assert prob.p_residual(start) <= prob.p_residual(far)
-    assert abs(start[1] - truth.y[i]) < 2 * step
+    assert abs(start[1] - true_p[1]) < 2 * step
     assert prob.p_residual(_scan_x(prob, far)) <= prob.p_residual(far)
+
+
+def test_refit_from_an_estimate_a_few_speckles_off_in_y_scans_y_too():
+    # the sweeps' refits that screen the basins again start from the estimate (refine_only):
+    # one whose y missed the speckle-wide basin (750/14, 10 um = 2.2 speckles off) was refined
+    # into a wrong diameter basin, 41 um small, before they scanned as a search from a box does
+    from ipicl.fit import _solve
+
+    true_p, step, problem = _droplet_among_truth(750, 14)
+    start = true_p + np.array([0, -10e-6, 0, 0])
+    fits = {}
+    for scan in (True, False):
+        st = FitSettings(refit_scans=scan)
+        fits[scan] = _solve(problem(st), st, 0.0, start=start, refine_only=True, rescreen=True)
+    assert abs(fits[True].d - true_p[3]) < 1e-6
+    assert abs(fits[True].y - true_p[1]) < 2 * step
+    assert abs(fits[False].d - true_p[3]) > 10e-6
