@@ -863,9 +863,26 @@ def _explained_already(excess):
     return int(np.sum(np.isfinite(excess) & (excess < EXCESS_SIGMA))) >= excess.size // 2 + 1
 
 
-def _model_explains(img, boxes, u, fits, noise_var):
-    """:func:`_typical_explained` of the fits ``fits`` (N,) of the particles in ``boxes``."""
-    return _typical_explained(_excesses(img, boxes, u, fits, noise_var))
+def _model_explains(img, boxes, u, fits, noise_var, judged=None):
+    """:func:`_typical_explained` of the fits ``fits`` (N,) of the particles in ``boxes``, of
+    those with indices ``judged`` only where given (:func:`_judged`)."""
+    excess = _excesses(img, boxes, u, fits, noise_var)
+    return _typical_explained(excess if judged is None else excess[judged])
+
+
+def _judged(shape, boxes, clusters, u, margin_px):
+    """Indices of the particles whose excess decides the restart gate: those whose snippet holds
+    no PI of another cluster (:func:`_intruders`), or all where every snippet holds one.
+
+    Until the boundary pass puts them in the model, such PIs are unexplained signal in the
+    snippet whatever the particle's fit: table 2's droplet frame 720 at +-5 px had a median
+    excess of 6 over all 20 particles, four of them at 45-354 from a neighbouring cluster's
+    PIs (0-6 after the boundary pass), so no restart ran, and a 114 um droplet sized 40 um
+    with status ``ok`` kept its wrong basin.
+    """
+    intruded = _intruders(shape, boxes, clusters, u, margin_px)
+    clean = np.array([i for i in range(len(boxes)) if i not in intruded], int)
+    return clean if clean.size else np.arange(len(boxes))
 
 
 @one_blas_thread
@@ -1008,6 +1025,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         # cluster's restarts do not run last and alone. The result is that of restarting
         # after every cluster.
         excess = np.full(len(boxes), np.nan)
+        judged = _judged(img.shape, boxes, clusters, u, margin)
         waiting = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
         ready, queued, running = [], set(), {}
         solved, restarted = [None] * len(clusters), {}
@@ -1033,8 +1051,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                     excess[clusters[k]] = _excesses(img, [boxes[i] for i in clusters[k]], u,
                                                     [fits[i] for i in clusters[k]], noise_var)
             if noise_var is not None and not explained:
-                explained = (_explained_already(excess)
-                             or all(s is not None for s in solved) and _typical_explained(excess))
+                explained = (_explained_already(excess[judged])
+                             or all(s is not None for s in solved) and _typical_explained(excess[judged]))
             if explained:
                 for k, c in enumerate(clusters):
                     if solved[k] is not None and k not in queued:
@@ -1046,7 +1064,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         timings = {"clusters": [seconds for _, seconds in solved], "restarts": [seconds for _, seconds in restarted]}
         if restarted:
             # the boundary pass's restarts take the same gate, at the fits as they now are
-            explained = _model_explains(img, boxes, u, fits, noise_var)
+            explained = _model_explains(img, boxes, u, fits, noise_var, judged)
         if not explained:
             noise_var = None
         if split and len(clusters) > 1:

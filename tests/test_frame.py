@@ -517,6 +517,26 @@ def test_restarts_run_a_second_round_with_the_first_ones_in_place():
     assert np.all(d_err[[1, 14, 15]] < 3e-6), d_err * 1e6
 
 
+@pytest.mark.slow
+def test_restart_gate_is_not_shut_by_another_clusters_pi_in_the_snippets():
+    """Table 2 with droplets (single_lens@60), frame 720 at +-5 px: four particles' snippets
+    held PIs of a neighbouring cluster (excess 45-354 before the boundary pass), which put the
+    frame's median excess at 6, above the gate, so no restart ran and a 114 um droplet (particle
+    8, IoA 0.46) kept a 40 um basin with status ``ok``. Judged on the other particles, the gate
+    opens and its restart finds it."""
+    import dataclasses
+    import math
+
+    system = dataclasses.replace(presets.single_lens(), scattering_angle=math.radians(60))
+    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=720, noise_var=0.001)
+    err = 5 * np.random.default_rng(721).uniform(-1, 1, (20, 3))
+    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2])
+             for b, e in zip(true_boxes(system, truth, img.shape), err)]
+    res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=5.0, workers=2)
+    assert len(res.timings["restarts"]) > 0
+    assert abs(res.particles.d[8] - truth.d[8]) < 3e-6, (res.particles.d[8] - truth.d[8]) * 1e6
+
+
 def test_gate_decided_early_holds_whatever_the_rest_give():
     from ipicl.frame import EXCESS_SIGMA, _explained_already, _typical_explained
 
@@ -536,6 +556,19 @@ def test_gate_decided_early_holds_whatever_the_rest_give():
     assert decided > 20
     assert not _explained_already(np.array([0.0, 0.0, np.nan, np.nan]))
     assert _explained_already(np.array([0.0, 0.0, 0.0, np.nan]))
+
+
+def test_gate_judges_the_particles_whose_snippets_hold_no_other_clusters_pi():
+    # the first two discs do not touch (separate clusters), but each one's snippet holds the
+    # other's rim: until the boundary pass their excess says nothing about the model
+    from ipicl.frame import _judged
+
+    boxes = [ipicl.Box(100.0, 100.0, 40.0), ipicl.Box(140.0, 140.0, 40.0), ipicl.Box(350.0, 350.0, 40.0)]
+    clusters = overlap_clusters(boxes, 5.0)
+    assert len(clusters) == 3
+    assert list(_judged((500, 500), boxes, clusters, 1.0, 5.0)) == [2]
+    # every snippet holds another cluster's PI: all are judged, not none
+    assert list(_judged((500, 500), boxes[:2], overlap_clusters(boxes[:2], 5.0), 1.0, 5.0)) == [0, 1]
 
 
 def test_boundary_refits_wait_only_for_the_ones_they_hold_in_the_background(monkeypatch):
