@@ -929,8 +929,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         cluster leaves its snippet unexplained at the pixel noise (chi-square excess above
         ``restart_sigma`` of its standard deviations); kept where the cluster's residual drops.
         This runs only where the model explains the frame's typical particle (median excess
-        below ``EXCESS_SIGMA``; not the case on real frames, whose optics the model
-        approximates), a solved cluster's restarts as soon as that is decided.
+        below ``EXCESS_SIGMA`` over the particles whose snippet holds no PI of another
+        cluster; not the case on real frames, whose optics the model approximates), a solved
+        cluster's restarts as soon as that is decided.
     noise_var : float, optional
         Pixel noise variance of ``image`` (intensity units squared) for that test; default:
         estimated from the pixels no box reaches (:func:`frame_noise_var`; no restarts where
