@@ -719,7 +719,7 @@ def _intruders(shape, boxes, clusters, u, margin_px):
     return out
 
 
-def _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin_px, submit, workers=1):
+def _boundary_pass(img, boxes, clusters, fits, est, coupling, intruders, submit, workers=1):
     """Refit each particle whose window holds part of another cluster's PI, that PI in the model.
 
     Clusters are those of touching PI discs, but a particle's snippet is a square around its
@@ -730,7 +730,7 @@ def _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin_px, subm
     (:func:`_boundary_refit`) in turn, by particle index, with its cluster and those PIs at
     their estimates in its background.
 
-    ``submit(i, others, est, coupling, fit)`` starts the refit of particle i (the estimates and
+    ``intruders``: :func:`_intruders` of the frame. ``submit(i, others, est, coupling, fit)`` starts the refit of particle i (the estimates and
     couplings of ``others`` by particle, and its fit) and returns a future of its result; up to
     ``workers`` run at once. A refit waits only for the earlier ones that it or they hold in
     the background, so the result is that of refitting one at a time. Updates ``fits``, ``est``
@@ -738,7 +738,7 @@ def _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin_px, subm
     """
     label = {i: k for k, c in enumerate(clusters) for i in c}
     near = {i: [j for j in clusters[label[i]] + extra if j != i]
-            for i, extra in _intruders(img.shape, boxes, clusters, u, margin_px).items()}
+            for i, extra in intruders.items()}
     order = list(near)
     waits = {j: {i for i in order[:n] if i in near[j] or j in near[i]} for n, j in enumerate(order)}
     done, running = set(), {}
@@ -870,9 +870,10 @@ def _model_explains(img, boxes, u, fits, noise_var, judged=None):
     return _typical_explained(excess if judged is None else excess[judged])
 
 
-def _judged(shape, boxes, clusters, u, margin_px):
-    """Indices of the particles whose excess decides the restart gate: those whose snippet holds
-    no PI of another cluster (:func:`_intruders`), or all where every snippet holds one.
+def _judged(intruders, n):
+    """Indices of the particles (of ``n``) whose excess decides the restart gate: those whose
+    snippet holds no PI of another cluster (not in ``intruders``, :func:`_intruders`), or all
+    where every snippet holds one.
 
     Until the boundary pass puts them in the model, such PIs are unexplained signal in the
     snippet whatever the particle's fit: table 2's droplet frame 720 at +-5 px had a median
@@ -880,9 +881,8 @@ def _judged(shape, boxes, clusters, u, margin_px):
     PIs (0-6 after the boundary pass), so no restart ran, and a 114 um droplet sized 40 um
     with status ``ok`` kept its wrong basin.
     """
-    intruded = _intruders(shape, boxes, clusters, u, margin_px)
-    clean = np.array([i for i in range(len(boxes)) if i not in intruded], int)
-    return clean if clean.size else np.arange(len(boxes))
+    clean = np.array([i for i in range(n) if i not in intruders], int)
+    return clean if clean.size else np.arange(n)
 
 
 @one_blas_thread
@@ -1026,7 +1026,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         # cluster's restarts do not run last and alone. The result is that of restarting
         # after every cluster.
         excess = np.full(len(boxes), np.nan)
-        judged = _judged(img.shape, boxes, clusters, u, margin)
+        intruders = _intruders(img.shape, boxes, clusters, u, margin)
+        judged = _judged(intruders, len(boxes))
         waiting = sorted(range(len(clusters)), key=lambda k: -len(clusters[k]))
         ready, queued, running = [], set(), {}
         solved, restarted = [None] * len(clusters), {}
@@ -1074,7 +1075,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             def refit(*a):
                 return submit(boundary_task, *a, *local_args, noise_var, restart_sigma)
 
-            _boundary_pass(img, boxes, clusters, fits, est, coupling, u, margin, refit, workers)
+            _boundary_pass(img, boxes, clusters, fits, est, coupling, intruders, refit, workers)
             timings["boundary"] = time.perf_counter() - tb
     xyzd = np.array([[f.x, f.y, f.z, f.d] for f in fits])
     for i, f in enumerate(fits):

@@ -524,14 +524,7 @@ def test_restart_gate_is_not_shut_by_another_clusters_pi_in_the_snippets():
     frame's median excess at 6, above the gate, so no restart ran and a 114 um droplet (particle
     8, IoA 0.46) kept a 40 um basin with status ``ok``. Judged on the other particles, the gate
     opens and its restart finds it."""
-    import dataclasses
-    import math
-
-    system = dataclasses.replace(presets.single_lens(), scattering_angle=math.radians(60))
-    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=720, noise_var=0.001)
-    err = 5 * np.random.default_rng(721).uniform(-1, 1, (20, 3))
-    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2])
-             for b, e in zip(true_boxes(system, truth, img.shape), err)]
+    system, img, truth, boxes = _droplet_frame(720)
     res = ipicl.fit_frame(img, system, boxes, box_uncertainty_px=5.0, workers=2)
     assert len(res.timings["restarts"]) > 0
     assert abs(res.particles.d[8] - truth.d[8]) < 3e-6, (res.particles.d[8] - truth.d[8]) * 1e6
@@ -566,19 +559,19 @@ def test_gate_judges_the_particles_whose_snippets_hold_no_other_clusters_pi():
     boxes = [ipicl.Box(100.0, 100.0, 40.0), ipicl.Box(140.0, 140.0, 40.0), ipicl.Box(350.0, 350.0, 40.0)]
     clusters = overlap_clusters(boxes, 5.0)
     assert len(clusters) == 3
-    assert list(_judged((500, 500), boxes, clusters, 1.0, 5.0)) == [2]
+    assert list(_judged(_intruders((500, 500), boxes, clusters, 1.0, 5.0), 3)) == [2]
     # every snippet holds another cluster's PI: all are judged, not none
-    assert list(_judged((500, 500), boxes[:2], overlap_clusters(boxes[:2], 5.0), 1.0, 5.0)) == [0, 1]
+    assert list(_judged(_intruders((500, 500), boxes[:2], overlap_clusters(boxes[:2], 5.0), 1.0, 5.0), 2)) == [0, 1]
 
 
-def test_boundary_refits_wait_only_for_the_ones_they_hold_in_the_background(monkeypatch):
+def test_boundary_refits_wait_only_for_the_ones_they_hold_in_the_background():
     """The boundary pass's schedule: a refit starts beside the earlier ones that neither holds
     the other in its background, and after those it does, at their new estimates."""
     import concurrent.futures
     from ipicl import frame
 
     # particles 0 and 1 reach into each other's windows, 3 into 4's
-    monkeypatch.setattr(frame, "_intruders", lambda *a: {0: [1], 1: [0], 3: [4]})
+    intruders = {0: [1], 1: [0], 3: [4]}
     clusters = [[0], [1], [2], [3], [4]]
     fits = [ipicl.fit.ParticleFit(0, 0, 0, 0, "ok", {}, {}, 0, 0.0, {}, "") for _ in range(5)]
     est = [np.full(4, float(i)) for i in range(5)]
@@ -592,7 +585,7 @@ def test_boundary_refits_wait_only_for_the_ones_they_hold_in_the_background(monk
         job.set_result((old, np.full(4, 10.0 + i), 2.0 + 0j))
         return job
 
-    frame._boundary_pass(np.zeros((8, 8)), [None] * 5, clusters, fits, est, coupling, 1.0, 4.0, submit, workers=2)
+    frame._boundary_pass(np.zeros((8, 8)), [None] * 5, clusters, fits, est, coupling, intruders, submit, workers=2)
     assert batches[:2] == [0, 3] and batches[2] == 1
     assert seen[0] == {0: 0.0, 1: 1.0}
     assert seen[1] == {1: 1.0, 0: 10.0}
@@ -627,20 +620,27 @@ def test_restart_sigma_sets_which_particles_are_restarted():
     assert len(low.timings["restarts"]) == 1
 
 
-def _droplet_among_truth(seed, i):
-    """Table 2 with droplets (bench/table2.py --system single_lens@60, +-5 px boxes): particle
-    i's truth (x, y, z, d), its speckle step and its problem for given settings, every other
-    particle at its truth."""
+def _droplet_frame(seed):
+    """Frame ``seed`` of table 2 with droplets (bench/table2.py --system single_lens@60, noise
+    0.001) and its +-5 px boxes (the benchmark's draws): (system, image, truth, boxes)."""
     import dataclasses
     import math
 
-    from ipicl.fit import _speckle_step
-
     system = dataclasses.replace(presets.single_lens(), scattering_angle=math.radians(60))
     img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=seed, noise_var=0.001)
-    b = true_boxes(system, truth, img.shape)[i]
-    err = 5 * np.random.default_rng(seed + 1).uniform(-1, 1, (20, 3))[i]
-    box = ipicl.Box(b.x_px + err[0], b.y_px + err[1], b.d_px + err[2])
+    err = 5 * np.random.default_rng(seed + 1).uniform(-1, 1, (20, 3))
+    boxes = [ipicl.Box(b.x_px + e[0], b.y_px + e[1], b.d_px + e[2])
+             for b, e in zip(true_boxes(system, truth, img.shape), err)]
+    return system, img, truth, boxes
+
+
+def _droplet_among_truth(seed, i):
+    """Particle i of :func:`_droplet_frame` ``seed``: its truth (x, y, z, d), its speckle step
+    and its problem for given settings, every other particle at its truth."""
+    from ipicl.fit import _speckle_step
+
+    system, img, truth, boxes = _droplet_frame(seed)
+    box = boxes[i]
     window = snippet_window(img.shape, box, 5.0)
     others = truth[[j for j in range(20) if j != i]]
 
