@@ -5,10 +5,13 @@ a frame comes out the same bit for bit whether it was fitted here or in a worker
 """
 
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 import contextlib
 import functools
 import multiprocessing
 import os
+import pickle
+import tempfile
 
 from threadpoolctl import threadpool_limits
 
@@ -35,15 +38,48 @@ def process_pool(workers, initializer=None, initargs=()):
     """A ``ProcessPoolExecutor`` of ``workers`` spawned, single-threaded processes, shut down on exit.
 
     The pool starts its processes as work is submitted, so the one-thread environment holds for
-    the whole ``with`` block, not only while the pool is made.
+    the whole ``with`` block, not only while the pool is made. ``initargs`` reach the workers
+    through a temporary file, not the spawn pipe: a child that dies while it starts (a script
+    without a main guard) leaves a parent writing more than a pipe holds waiting forever, where
+    a small payload lets the pool see the death and fail with a message saying why.
     """
-    with single_threaded_children():
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=initializer, initargs=initargs)
-        try:
-            yield pool
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+    _refuse_while_spawning()
+    payload = None
+    if initializer is not None:
+        fd, payload = tempfile.mkstemp(prefix="ipicl-worker-", suffix=".pickle")
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump((initializer, initargs), f, protocol=pickle.HIGHEST_PROTOCOL)
+    try:
+        with single_threaded_children():
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_init_from_file if payload else None,
+                                       initargs=(payload,) if payload else ())
+            try:
+                yield pool
+            except BrokenProcessPool as exc:
+                raise BrokenProcessPool(
+                    f"a worker process died ({exc}). A worker killed for memory is one cause; another is "
+                    "a script that asks for workers > 1 without `if __name__ == \"__main__\":` around "
+                    "its code, which every spawned worker runs again as it starts") from exc
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
+    finally:
+        if payload:
+            os.unlink(payload)
+
+
+def _init_from_file(path):
+    with open(path, "rb") as f:
+        initializer, initargs = pickle.load(f)
+    initializer(*initargs)
+
+
+def _refuse_while_spawning():
+    """A RuntimeError, at once, where this process is a spawned worker still importing its parent's
+    main module: a pool made there would spawn workers of its own, each doing the same."""
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise RuntimeError("workers > 1 were asked for while a spawned worker process was importing the "
+                           "main module: put the script's code under `if __name__ == \"__main__\":`")
 
 
 def one_blas_thread(func):

@@ -283,6 +283,52 @@ def test_worker_processes_start_single_threaded(monkeypatch):
     assert "OPENBLAS_NUM_THREADS" not in os.environ
 
 
+_UNGUARDED = """
+import numpy as np
+import ipicl
+from ipicl import presets
+
+system = presets.bubble_tank()
+shape = (128, 400)
+z = np.array([3e-3, 3.2e-3])
+x, y = system.from_pixels(np.array([60.0, 330.0]), np.array([64.0, 64.0]), z, shape)
+truth = ipicl.Particles(x, y, z, np.array([60e-6, 90e-6]))
+img = ipicl.render(system, truth, shape, backend="numpy")
+col, row = system.to_pixels(truth.x, truth.y, truth.z, shape)
+boxes = [ipicl.Box(c, r, system.d_pi(zi) / system.pixel_pitch) for c, r, zi in zip(col, row, z)]
+ipicl.fit_frame(img, system, boxes, workers=2, polish=False, ensemble=0, backend="numpy")
+print("fitted")
+"""
+
+
+@pytest.mark.parametrize("guarded", [False, True])
+def test_a_script_without_a_main_guard_fails_with_a_message_not_a_hang(tmp_path, guarded):
+    """Spawned workers run an unguarded script again as they start; the pool must see them die
+    (the frame's payload once blocked the parent writing to the spawn pipe) and say why."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    body = _UNGUARDED
+    if guarded:
+        body = 'if __name__ == "__main__":\n' + textwrap.indent(body, "    ")
+    script = tmp_path / "script.py"
+    script.write_text(body)
+    env = dict(os.environ, TMPDIR=str(tmp_path))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env,
+                         cwd=tmp_path)
+    if guarded:
+        assert run.returncode == 0, run.stderr
+        assert "fitted" in run.stdout
+    else:
+        assert run.returncode != 0
+        assert "fitted" not in run.stdout
+        assert "BrokenProcessPool: a worker process died" in run.stderr
+        assert 'if __name__ == "__main__":' in run.stderr
+    assert not list(tmp_path.glob("ipicl-worker-*"))  # the workers' payload file is removed
+
+
 def _overlapping_pair():
     system = presets.bubble_tank()
     shape = (200, 240)
