@@ -58,6 +58,7 @@ def main(argv=None):
     parser.add_argument("--system", default="bubble_tank", help="NAME[@DEG], as bench/table2.py")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "latency.md"))
     args = parser.parse_args(argv)
+    speed = [_host.speed_reference()]
     t_all = time.perf_counter()
     names = [_host.checkout_label(c) for c in args.code]
     rows, walls = [], {s: [[] for _ in args.code] for s in args.scales}
@@ -73,12 +74,14 @@ def main(argv=None):
                 walls[scale][k].append(g["wall"])
             rows.append(_host.row(str(seed), f"+-{scale:g} px", *(f"{g['wall']:.1f}" for g in got),
                             *(f"{d:.1e}" for d in diffs[1:]), " / ".join(str(g["outliers"]) for g in got)))
+    speed.append(_host.speed_reference())
     num, others = ["---:"] * len(names), ["---:"] * (len(names) - 1)
     lines = ["# Latency: one table-2 frame at a time, clusters on worker processes", "",
              f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
              f"- command: `{_host.command('latency.py', sys.argv[1:] if argv is None else argv)}`",
              f"- host: {_host.cpu_name()}, {os.cpu_count()} cores; `fit_frame(..., workers={args.workers})`, "
              f"numpy float64 forward model; total {(time.perf_counter() - t_all) / 60:.1f} min",
+             _host.speed_line(*speed),
              f"- {args.frames} frames x 20 particles (bench/table2.py seeds from {args.seed}), noise variance "
              f"{args.noise_var:g}, system {args.system}; each frame fitted by each checkout in turn, "
              "each in a fresh process",

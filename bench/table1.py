@@ -110,7 +110,7 @@ def summarise(results, labels):
     return rows
 
 
-def write_table(rows, args, elapsed, path):
+def write_table(rows, args, elapsed, speed, path):
     base = rows["FFT+BB (+-1 px)"]
     lines = [
         "# Table 1 protocol: single particle images (bubble preset)",
@@ -119,6 +119,7 @@ def write_table(rows, args, elapsed, path):
         f"- command: `{_host.command('table1.py', sys.argv[1:])}`",
         f"- host: {platform.machine()}, {_host.cpu_name()}, {os.cpu_count()} cores, {args.workers} worker "
         f"process(es), one thread each; forward model: numpy float64 reference path",
+        _host.speed_line(*speed),
         f"- {args.n} particles, x, y in [-1, 1] mm, z in [1, 8] mm, d in [20, 300] um; noise: normalised "
         f"image + N(0.1, variance {args.noise_var}), clipped to [0, 1]; total wall time {elapsed / 60:.1f} min",
         "",
@@ -168,9 +169,12 @@ def main():
     parser.add_argument("--seed", type=int, default=20260)
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "table1.md"))
     args = parser.parse_args()
+    speed = [_host.speed_reference()]
     t0 = time.perf_counter()
     rows = run(args.n, args.workers, args.noise_var, args.seed)
-    print(write_table(rows, args, time.perf_counter() - t0, args.out))
+    elapsed = time.perf_counter() - t0
+    speed.append(_host.speed_reference())
+    print(write_table(rows, args, elapsed, speed, args.out))
 
 
 if __name__ == "__main__":

@@ -145,6 +145,7 @@ def main():
     parser.add_argument("--out-dir", default=str(ROOT / "bench" / "results"))
     args = parser.parse_args()
     shape = tuple(args.shape)
+    speed = [_host.speed_reference()]
     t0 = time.perf_counter()
     system_for(args.system)
     jobs = [(args.seed + 10 * i, args.noise_var, args.particles, shape, args.settings, args.brightness, args.system)
@@ -152,6 +153,7 @@ def main():
     with ProcessPoolExecutor(args.workers) as ex:
         frames = list(ex.map(run_frame, jobs))
     elapsed = time.perf_counter() - t0
+    speed.append(_host.speed_reference())
     truth = np.concatenate([f["truth"] for f in frames])
     ioa = np.concatenate([f["ioa"] for f in frames])
     labels = list(PAPER)
@@ -163,6 +165,7 @@ def main():
         f"- command: `{_host.command('table2.py', sys.argv[1:])}`",
         f"- host: {platform.machine()}, {_host.cpu_name()}, {os.cpu_count()} cores, {args.workers} workers x 1 thread; "
         f"total {elapsed / 60:.1f} min",
+        _host.speed_line(*speed),
         f"- {args.frames} frames x {args.particles} particles, {shape[1]} x {shape[0]} px, source density "
         f"{np.mean([f['density'] for f in frames]):.2f} (mean), noise variance {args.noise_var}, "
         f"PI brightness {args.brightness}",
