@@ -33,6 +33,7 @@ import platform
 import sys
 import time
 import traceback
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -202,9 +203,7 @@ def fit_one_frame(task):
     from .frames_io import derotate, derotated_boxes, original_pixels, read_frame
 
     t0 = time.perf_counter()
-    out = {"key": task["key"], "path": str(task["path"]), "status": "failed", "reason": "", "rows": [],
-           "n_boxes": 0, "seconds": {}, "device": "", "host": platform.node(),
-           "pid": os.getpid(), "pictures": {}, "warnings": [], "roll": 0.0}
+    out = _failed(task, "", host=platform.node(), pid=os.getpid())
     stage = "read"
     try:
         settings = dict(task["settings"])
@@ -489,13 +488,19 @@ def _results_dask(tasks, scheduler):
             client.close()
 
 
+def _failed(task, reason, host="", pid=None):
+    """The result of a frame that failed (:func:`fit_one_frame`'s keys): the one record of both
+    a frame that fails in its worker and a worker that dies, so the run's records agree."""
+    return {"key": task["key"], "path": str(task["path"]), "status": "failed", "reason": reason, "rows": [],
+            "n_boxes": 0, "seconds": {}, "device": "", "host": host, "pid": pid, "pictures": {}, "warnings": [],
+            "roll": 0.0}
+
+
 def _result_or_failure(fut, task):
     try:
         return fut.result()
     except Exception as exc:  # the worker died (killed, out of memory): the frame fails, the run goes on
-        return {"key": task["key"], "path": str(task["path"]), "status": "failed",
-                "reason": f"worker: {type(exc).__name__}: {exc}", "rows": [], "n_boxes": 0, "seconds": {},
-                "device": "", "host": "", "pid": None, "pictures": {}, "warnings": []}
+        return _failed(task, f"worker: {type(exc).__name__}: {exc}")
 
 
 def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=None, resume=False,
@@ -703,6 +708,12 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         where named ``_px``/``col``/``row``). A DataFrame when pandas is importable, else a dict
         of numpy columns. Failed frames have no rows; ``run.json`` in ``out`` lists them.
 
+    Warns
+    -----
+    RuntimeWarning
+        Where frames failed: how many, and each one's name and reason (the table alone would
+        not show them).
+
     Raises
     ------
     ValueError
@@ -726,6 +737,10 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     >>> table["frame"].tolist(), bool(abs(table["z"][0] - truth.z[0]) < 2e-4)
     (['f0'], True)
     """
-    return run_frames(paths, system, boxes=boxes, workers=workers, scheduler=scheduler, out=out, resume=resume,
-                      box_uncertainty_px=box_uncertainty_px, sweeps=sweeps, detection=detection,
-                      pictures=pictures, device=device, roll=roll, **settings).table()
+    run = run_frames(paths, system, boxes=boxes, workers=workers, scheduler=scheduler, out=out, resume=resume,
+                     box_uncertainty_px=box_uncertainty_px, sweeps=sweeps, detection=detection,
+                     pictures=pictures, device=device, roll=roll, **settings)
+    if run.failed:
+        warnings.warn(f"{len(run.failed)} of {len(run.frames)} frames failed and have no rows: "
+                      + "; ".join(f"{f['frame']}: {f['reason']}" for f in run.failed), RuntimeWarning, stacklevel=2)
+    return run.table()

@@ -185,6 +185,42 @@ def test_fit_frames_boxes_per_frame_as_lists(frames):
     assert table["status"].tolist() == ["ok"]
 
 
+def test_fit_frames_warns_of_the_frames_that_failed(frames, tmp_path):
+    paths, _ = frames
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"not a picture")
+    with pytest.warns(RuntimeWarning, match=r"1 of 2 frames failed and have no rows: broken: "):
+        table = fit_frames([paths[0], bad], SYSTEM, boxes=[paths[0].parent / "boxes" / "f00.csv"] * 2, workers=1,
+                           **FAST)
+    assert table["frame"].tolist() == ["f00"]
+
+
+def test_a_worker_that_dies_fails_its_frames_and_the_run_goes_on(tmp_path):
+    """A worker killed (for memory, or an unguarded script's worker dying as it starts) fails
+    its frames with the reason; the run's records keep every field of a failed frame."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "script.py"
+    script.write_text(
+        "import numpy as np\n"
+        "from ipicl import presets, synth\n"
+        "from ipicl.pipeline import run_frames\n"
+        "system = presets.bubble_tank()\n"
+        "img, _ = synth.dense_frame(system, n=1, shape=(96, 112), seed=3, noise_var=0.0, z_range=(2e-3, 3e-3))\n"
+        "paths = [f'f{k}.npy' for k in range(2)]\n"
+        "for p in paths:\n"
+        "    np.save(p, img)\n"
+        "run = run_frames(paths, system, workers=2, polish=False, ensemble=0, sweeps=1)\n"
+        "print('failed', len(run.failed), run.failed[0]['reason'].split(':')[1].strip())\n")
+    env = dict(os.environ, TMPDIR=str(tmp_path))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env,
+                          cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "failed 2 BrokenProcessPool" in done.stdout
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(workers=0), "workers"),
     (dict(workers=2, scheduler="tcp://127.0.0.1:1"), "not both"),
