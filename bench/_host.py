@@ -74,8 +74,9 @@ def speed_reference(blocks=9, repeats=500):
     (complex Gaussian tables, a small complex matrix product, a taper, an accumulation, a real
     FFT of a snippet): the fastest of ``blocks`` blocks of ``repeats``, per repeat.
 
-    The same fits on this host took 1.4 times longer on one day than on another (table-2 frame
-    700 at +-5 px, the same estimates: 40.1 s on 2026-12-18, 28.9 s on 2026-12-20), and this
+    The same fits on this host took 1.3 times longer on one day than on another (table-2 frame
+    700 at +-5 px by ``bench/latency.py`` with checkout 43b186c: 40.1 s on 2026-12-18, 29.9 s on
+    2026-12-20, the estimates identical to the last digit), and this
     number itself moved between 0.08 and 0.14 ms within minutes on 2026-12-20: seconds measured
     in different runs are comparable only next to it, taken at the start and the end of each
     run, and side-by-side ratios (``bench/latency.py --code A B``) remain the measure of a
