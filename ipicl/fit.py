@@ -81,6 +81,11 @@ class FitSettings:
         (``_valley_diameters``): ``P_dia`` at a box whose z is far off can be flat over the whole
         range for a small PI with few, aliased fringes. (2) Walk on along the fringe branches
         for as long as each is the best so far (up to ``_BRANCH_DESCENT`` more per side).
+        (3) In a frame's refits from an estimate that screen the diameter basins again, start
+        each other diameter with x moved to keep the estimate's disc in place, and add the
+        residual's basins along that valley (``_valley_starts``): a droplet from a frame at
+        +-5 px could sit in a basin 13-14 um small with x a pixel over, where the refits
+        screened the true diameter at the wrong basin's x.
         ``"auto"``: where ``box_uncertainty_px >= WIDE_BOX_PX``. Table 2 at +-5 px: d outliers
         33 -> 25 of 200 for 32 % more time per frame; at +-1 px it changed no outlier count
         (17) for 35 % more time, hence off there (bench/results/table2_low_noise*.md).
@@ -942,6 +947,16 @@ def _centroid_shifts(prob, ds, p):
     return 0.5 * ds * np.divide((power * w).sum(axis=1), total, out=np.zeros_like(total), where=total > 0)
 
 
+def _valley_starts(prob, st, p, diameters):
+    """Starts (x, y, z, d) at p for other ``diameters``, each with x moved to keep p's disc in
+    place (:func:`_centroid_shifts`), and the residual's basins along that valley
+    (:func:`_valley_diameters`)."""
+    shifts = _centroid_shifts(prob, np.r_[diameters, p[3]], p)
+    starts = [np.r_[np.clip(p[0] + sh - shifts[-1], prob.lower[0], prob.upper[0]), p[1:3], d]
+              for sh, d in zip(shifts[:-1], diameters)]
+    return starts + [np.r_[x, p[1:3], d] for x, d in _valley_diameters(prob, st, p, list(diameters) + [p[3]])]
+
+
 def _valley_diameters(prob, st, p, known):
     """Diameters of the best basins of the residual along the valley of a fixed disc, at p.
 
@@ -1361,7 +1376,10 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                 _recentre(prob, [p0[3]] + found)
                 # not the phase-free basins: on 5 table-2 frames they changed no outlier here and
                 # cost a quarter of the frame's time (15 s of 67)
-                others = _starts_for(prob, p0, found)
+                if _wide_box(prob, st.wide_box_search):
+                    others = _valley_starts(prob, st, p0, found)
+                else:
+                    others = _starts_for(prob, p0, found)
                 if _wide_box(prob, st.refit_scans):
                     p0, others = _place_scans(prob, st, p0, others)
             return _finish(prob, st, t0, initial, *_refine(prob, st, p0, alternatives=others))

@@ -727,6 +727,28 @@ def test_overlapped_droplet_from_a_wide_box_finds_its_basin_by_the_place_scans(s
     assert prob.p_residual(_scan_x(prob, far)) <= prob.p_residual(far)
 
 
+@pytest.mark.parametrize("seed,i,offset_um", [(710, 4, (7.4, 0.5, -14.2)), (740, 16, (8.1, -0.1, -13.4))])
+def test_refit_from_a_wrong_basin_with_its_disc_in_place_screens_along_the_valley(seed, i, offset_um):
+    # a droplet half under its neighbours (IoA 0.36 and 0.99) came out of a frame from +-5 px
+    # boxes with d 14 and 13 um small and x a pixel (7-8 um) over, so that its disc stayed in
+    # place; every other particle at its truth, a refit from that estimate kept the wrong
+    # basin: its other diameters were screened at the estimate's x, a disc's shift away from
+    # where they fit (wide_box_search=False also drops the branch descent: the defaults before
+    # the valley screen kept these basins too)
+    from ipicl.fit import _solve
+
+    true_p, step, problem = _droplet_among_truth(seed, i)
+    dx, dy, dd = (v * 1e-6 for v in offset_um)
+    start = true_p + np.array([dx, dy, 0.0, dd])
+    fits = {}
+    for valley in (True, False):
+        st = FitSettings(wide_box_search=valley)
+        fits[valley] = _solve(problem(st), st, 0.0, start=start, refine_only=True, rescreen=True)
+    assert abs(fits[True].d - true_p[3]) < 1e-6
+    assert abs(fits[True].x - true_p[0]) < 2 * step
+    assert abs(fits[False].d - true_p[3]) > 10e-6
+
+
 def test_refit_from_an_estimate_a_few_speckles_off_in_y_scans_y_too():
     # the sweeps' refits that screen the basins again start from the estimate (refine_only):
     # one whose y missed the speckle-wide basin (750/14, 10 um = 2.2 speckles off) was refined
