@@ -18,6 +18,7 @@ __all__ = [
     "kernel",
     "kernel_source",
     "devices",
+    "build_problem",
     "describe_devices",
     "OpenCLUnavailable",
 ]
@@ -56,6 +57,34 @@ def devices():
     return found
 
 
+_PROBE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
+
+
+@functools.lru_cache(maxsize=None)
+def build_problem(device):
+    """Why ``device`` cannot build an OpenCL C program, or None where it can.
+
+    A driver can list a device whose compiler then fails on every program: PoCL's LLVM on a
+    CPU it does not know (an AMD EPYC host on 2026-12-20: ``error: unknown target CPU
+    'generic'``). One trial build of a one-line kernel per device says so before any real
+    work. Returns the build log's last error line (str), or None.
+    """
+    cl = _cl()
+    try:
+        cl.Program(cl.Context([device]), _PROBE).build()
+    except cl.Error as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        errors = [ln for ln in lines if ln.lower().startswith("error")]
+        return (errors or lines or [type(exc).__name__])[-1]
+    return None
+
+
+def _unusable(device):
+    return OpenCLUnavailable(
+        f"OpenCL device {device.name.strip()!r} cannot build programs ({build_problem(device)}): choose "
+        "another (--device, PYOPENCL_CTX) or set IPICL_OPENCL=0 for the numpy reference path")
+
+
 @functools.lru_cache(maxsize=None)
 def _default_queue(selector, device_index=None):
     cl = _cl()
@@ -72,8 +101,13 @@ def _default_queue(selector, device_index=None):
             raise OpenCLUnavailable(
                 "no OpenCL device found: install a driver (ICD) or `pip install pocl-binary-distribution`, "
                 "or set IPICL_OPENCL=0 for the numpy reference path")
-        gpus = [d for d in found if d.type & cl.device_type.GPU]
-        ctx = cl.Context([(gpus or found)[0]])
+        usable = [d for d in found if build_problem(d) is None]
+        if not usable:
+            raise _unusable(found[0])
+        gpus = [d for d in usable if d.type & cl.device_type.GPU]
+        ctx = cl.Context([(gpus or usable)[0]])
+    if build_problem(ctx.devices[0]) is not None:
+        raise _unusable(ctx.devices[0])
     return cl.CommandQueue(ctx)
 
 
@@ -94,7 +128,8 @@ def get_queue(queue=None, device=None):
     Raises
     ------
     OpenCLUnavailable
-        OpenCL is turned off or no device exists.
+        OpenCL is turned off, no device exists, or the chosen one cannot build programs
+        (:func:`build_problem`).
     """
     if queue is not None:
         return queue
@@ -152,7 +187,13 @@ def build(queue, name, defines, fast_math=False):
     options = tuple(f"-D{k}={v}" for k, v in sorted(defines.items()))
     if fast_math:
         options += ("-cl-fast-relaxed-math",)
-    return _build(queue.context, name, options)
+    try:
+        return _build(queue.context, name, options)
+    except _cl().Error:
+        # a queue made elsewhere on a device that builds nothing: say so, not the kernel's log
+        if build_problem(queue.device) is not None:
+            raise _unusable(queue.device) from None
+        raise
 
 
 @functools.lru_cache(maxsize=None)
@@ -167,10 +208,10 @@ def kernel(queue, name, kernel_name, defines, fast_math=False):
 
 
 def describe_devices():
-    """Rows (index, platform, device, type, compute units, fp64) for ``ipicl info``."""
+    """Rows (index, platform, device, type, compute units, fp64, build problem or None) for ``ipicl info``."""
     cl = _cl()
     rows = []
     for i, d in enumerate(devices()):
         rows.append((i, d.platform.name, d.name.strip(), cl.device_type.to_string(d.type),
-                     d.max_compute_units, has_fp64(d)))
+                     d.max_compute_units, has_fp64(d), build_problem(d)))
     return rows

@@ -48,8 +48,10 @@ def cmd_info(args):
         print("OpenCL: no device found. Install a driver, or: python -m pip install pocl-binary-distribution")
         return 1
     print("OpenCL devices:")
-    for i, platform, name, kind, units, fp64 in rows:
-        print(f"  [{i}] {name}  ({kind}, {units} compute units, fp64: {'yes' if fp64 else 'no'})  platform: {platform}")
+    for i, platform, name, kind, units, fp64, problem in rows:
+        builds = "builds programs" if problem is None else f"CANNOT build programs: {problem}"
+        print(f"  [{i}] {name}  ({kind}, {units} compute units, fp64: {'yes' if fp64 else 'no'}, {builds})  "
+              f"platform: {platform}")
     try:
         q = _cl.get_queue(None, args.device)
         print(f"used: {_device_line(q)}")

@@ -11,7 +11,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ipicl import _cl  # noqa: E402
 
 
+def _no_usable_device():
+    """Why no OpenCL device here can build programs, or None where one can (or OpenCL is off)."""
+    if not _cl.opencl_enabled():
+        return None
+    found = _cl.devices()
+    problems = [f"{d.name.strip()}: {_cl.build_problem(d)}" for d in found]
+    if found and all(_cl.build_problem(d) is not None for d in found):
+        return "; ".join(problems)
+    return None
+
+
+# where every device listed fails to build (PoCL's LLVM on a CPU it does not know), the tests
+# of the default backend take the numpy path, as a user would with IPICL_OPENCL=0; the
+# per-device tests are skipped with the build error, and pytest's header says so
+_UNUSABLE = _no_usable_device()
+if _UNUSABLE:
+    os.environ["IPICL_OPENCL"] = "0"
+
+
+def pytest_report_header(config):
+    if _UNUSABLE:
+        return f"OpenCL: no device builds programs ({_UNUSABLE}); tests run with IPICL_OPENCL=0"
+    return None
+
+
 def _device_params():
+    if _UNUSABLE:
+        return [pytest.param(None, marks=pytest.mark.skip(reason=f"no OpenCL device builds programs: {_UNUSABLE}"))]
     if not _cl.opencl_enabled():
         return [pytest.param(None, marks=pytest.mark.skip(reason="OpenCL turned off (IPICL_OPENCL=0)"))]
     found = _cl.devices()
@@ -19,7 +46,13 @@ def _device_params():
         return [pytest.param(None, marks=pytest.mark.skip(reason="no OpenCL device found"))]
     wanted = os.environ.get("IPICL_TEST_DEVICES")
     indices = [int(v) for v in wanted.split(",")] if wanted else range(len(found))
-    return [pytest.param(i, id=f"dev{i}-{found[i].name.strip()[:24]}") for i in indices]
+    params = []
+    for i in indices:
+        problem = _cl.build_problem(found[i])
+        marks = [pytest.mark.skip(reason=f"{found[i].name.strip()} cannot build OpenCL programs: {problem}")] \
+            if problem else []
+        params.append(pytest.param(i, id=f"dev{i}-{found[i].name.strip()[:24]}", marks=marks))
+    return params
 
 
 @pytest.fixture(params=_device_params(), scope="session")
