@@ -66,7 +66,8 @@ def build_problem(device):
 
     A driver can list a device whose compiler then fails on every program: PoCL's LLVM on a
     CPU it does not know (an AMD EPYC host on 2026-12-20: ``error: unknown target CPU
-    'generic'``). One trial build of a one-line kernel per device says so before any real
+    'generic'``, pocl/pocl issue 1049: LLVM names an unknown host CPU "generic", which it then
+    rejects as a target, and no setting of PoCL's overrides it). One trial build of a one-line kernel per device says so before any real
     work. Returns the build log's last error line (str), or None.
     """
     cl = _cl()
