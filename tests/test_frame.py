@@ -727,6 +727,20 @@ def test_overlapped_droplet_from_a_wide_box_finds_its_basin_by_the_place_scans(s
     assert prob.p_residual(_scan_x(prob, far)) <= prob.p_residual(far)
 
 
+def _refits_with_and_without(seed, i, offset, setting):
+    """Particle i of droplet frame ``seed`` (the others at their truth) refitted from its truth
+    moved by ``offset`` (x, y, z, d; m) as a frame's re-screen does, with the FitSettings field
+    ``setting`` True and False: (truth, speckle step, {True: fit, False: fit})."""
+    from ipicl.fit import _solve
+
+    true_p, step, problem = _droplet_among_truth(seed, i)
+    fits = {}
+    for on in (True, False):
+        st = FitSettings(**{setting: on})
+        fits[on] = _solve(problem(st), st, 0.0, start=true_p + offset, refine_only=True, rescreen=True)
+    return true_p, step, fits
+
+
 @pytest.mark.parametrize("seed,i,offset_um", [(710, 4, (7.4, 0.5, -14.2)), (740, 16, (8.1, -0.1, -13.4))])
 def test_refit_from_a_wrong_basin_with_its_disc_in_place_screens_along_the_valley(seed, i, offset_um):
     # a droplet half under its neighbours (IoA 0.36 and 0.99) came out of a frame from +-5 px
@@ -735,15 +749,8 @@ def test_refit_from_a_wrong_basin_with_its_disc_in_place_screens_along_the_valle
     # basin: its other diameters were screened at the estimate's x, a disc's shift away from
     # where they fit (wide_box_search=False also drops the branch descent: the defaults before
     # the valley screen kept these basins too)
-    from ipicl.fit import _solve
-
-    true_p, step, problem = _droplet_among_truth(seed, i)
     dx, dy, dd = (v * 1e-6 for v in offset_um)
-    start = true_p + np.array([dx, dy, 0.0, dd])
-    fits = {}
-    for valley in (True, False):
-        st = FitSettings(wide_box_search=valley)
-        fits[valley] = _solve(problem(st), st, 0.0, start=start, refine_only=True, rescreen=True)
+    true_p, step, fits = _refits_with_and_without(seed, i, np.array([dx, dy, 0.0, dd]), "wide_box_search")
     assert abs(fits[True].d - true_p[3]) < 1e-6
     assert abs(fits[True].x - true_p[0]) < 2 * step
     assert abs(fits[False].d - true_p[3]) > 10e-6
@@ -753,14 +760,7 @@ def test_refit_from_an_estimate_a_few_speckles_off_in_y_scans_y_too():
     # the sweeps' refits that screen the basins again start from the estimate (refine_only):
     # one whose y missed the speckle-wide basin (750/14, 10 um = 2.2 speckles off) was refined
     # into a wrong diameter basin, 41 um small, before they scanned as a search from a box does
-    from ipicl.fit import _solve
-
-    true_p, step, problem = _droplet_among_truth(750, 14)
-    start = true_p + np.array([0, -10e-6, 0, 0])
-    fits = {}
-    for scan in (True, False):
-        st = FitSettings(refit_scans=scan)
-        fits[scan] = _solve(problem(st), st, 0.0, start=start, refine_only=True, rescreen=True)
+    true_p, step, fits = _refits_with_and_without(750, 14, np.array([0, -10e-6, 0, 0]), "refit_scans")
     assert abs(fits[True].d - true_p[3]) < 1e-6
     assert abs(fits[True].y - true_p[1]) < 2 * step
     assert abs(fits[False].d - true_p[3]) > 10e-6
