@@ -947,14 +947,14 @@ def _centroid_shifts(prob, ds, p):
     return 0.5 * ds * np.divide((power * w).sum(axis=1), total, out=np.zeros_like(total), where=total > 0)
 
 
-def _valley_starts(prob, st, p, diameters):
+def _valley_starts(prob, st, p, diameters, known):
     """Starts (x, y, z, d) at p for other ``diameters``, each with x moved to keep p's disc in
     place (:func:`_centroid_shifts`), and the residual's basins along that valley
-    (:func:`_valley_diameters`)."""
+    (:func:`_valley_diameters`, without those near the ``known`` diameters)."""
     shifts = _centroid_shifts(prob, np.r_[diameters, p[3]], p)
     starts = [np.r_[np.clip(p[0] + sh - shifts[-1], prob.lower[0], prob.upper[0]), p[1:3], d]
               for sh, d in zip(shifts[:-1], diameters)]
-    return starts + [np.r_[x, p[1:3], d] for x, d in _valley_diameters(prob, st, p, list(diameters) + [p[3]])]
+    return starts + [np.r_[x, p[1:3], d] for x, d in _valley_diameters(prob, st, p, known)]
 
 
 def _valley_diameters(prob, st, p, known):
@@ -1377,7 +1377,7 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                 # not the phase-free basins: on 5 table-2 frames they changed no outlier here and
                 # cost a quarter of the frame's time (15 s of 67)
                 if _wide_box(prob, st.wide_box_search):
-                    others = _valley_starts(prob, st, p0, found)
+                    others = _valley_starts(prob, st, p0, found, found + [p0[3]])
                 else:
                     others = _starts_for(prob, p0, found)
                 if _wide_box(prob, st.refit_scans):
@@ -1416,11 +1416,8 @@ def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):
                 # stage 1 placed the fringe-free disc for its own diameter: another diameter's x
                 # keeps that disc in place (table 2, +-5 px: 209 um bubbles sized 108 um, their
                 # true basin screened from the x of the wrong one, 30 um off)
-                shifts = _centroid_shifts(prob, np.r_[extra, p1[3]], p1)
-                others = [np.r_[np.clip(p1[0] + sh - shifts[-1], prob.lower[0], prob.upper[0]), p1[1:3], d]
-                          for sh, d in zip(shifts[:-1], extra)]
-                # from stage 1's own diameter, which its x goes with
-                others += [np.r_[x, p1[1:3], d] for x, d in _valley_diameters(prob, st, p1, ds)]
+                # (the valley's basins from stage 1's own diameter, which its x goes with)
+                others = _valley_starts(prob, st, p1, extra, ds)
             else:
                 others = _starts_for(prob, p2, extra)
             # the phase-free likelihood's basins, each with its own place (box start: the shifts
