@@ -67,8 +67,24 @@ def build_problem(device):
     A driver can list a device whose compiler then fails on every program: PoCL's LLVM on a
     CPU it does not know (an AMD EPYC host on 2026-12-20: ``error: unknown target CPU
     'generic'``, pocl/pocl issue 1049: LLVM names an unknown host CPU "generic", which it then
-    rejects as a target, and no setting of PoCL's overrides it). One trial build of a one-line kernel per device says so before any real
-    work. Returns the build log's last error line (str), or None.
+    rejects as a target, and no setting of PoCL's overrides it). One trial build of a one-line
+    kernel per device (memoised) says so before any real work.
+
+    Parameters
+    ----------
+    device : pyopencl.Device
+        One of :func:`devices`.
+
+    Returns
+    -------
+    str or None
+        The build log's last error line where the trial build fails, else None.
+
+    Examples
+    --------
+    >>> from ipicl import _cl
+    >>> all(_cl.build_problem(d) is None or isinstance(_cl.build_problem(d), str) for d in _cl.devices())
+    True
     """
     cl = _cl()
     try:

@@ -15,10 +15,9 @@ def _no_usable_device():
     """Why no OpenCL device here can build programs, or None where one can (or OpenCL is off)."""
     if not _cl.opencl_enabled():
         return None
-    found = _cl.devices()
-    problems = [f"{d.name.strip()}: {_cl.build_problem(d)}" for d in found]
-    if found and all(_cl.build_problem(d) is not None for d in found):
-        return "; ".join(problems)
+    problems = [(d.name.strip(), _cl.build_problem(d)) for d in _cl.devices()]
+    if problems and all(p is not None for _, p in problems):
+        return "; ".join(f"{name}: {p}" for name, p in problems)
     return None
 
 

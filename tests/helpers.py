@@ -1,4 +1,9 @@
-"""Test helpers: the accuracy tolerances of every float32/float64 comparison, kept in one place."""
+"""Test helpers: the accuracy tolerances of every float32/float64 comparison, kept in one place,
+and a runner for scripts that must start their own worker processes."""
+
+import os
+import subprocess
+import sys
 
 import numpy as np
 
@@ -43,3 +48,13 @@ SINGLE_RTOL_MEASURED = 1e-5
 SINGLE_ATOL_INCOHERENT = 1e-6
 #: ssim vs skimage.metrics.structural_similarity
 SSIM_ATOL = 1e-6
+
+
+def run_script(folder, text, timeout=240):
+    """Run the Python source ``text`` as ``folder/script.py`` in a fresh interpreter, in
+    ``folder`` and with its temporary files there (``TMPDIR``): spawned workers re-import a
+    script, which no in-process call can show. Returns the ``subprocess.CompletedProcess``."""
+    script = folder / "script.py"
+    script.write_text(text)
+    return subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=timeout,
+                          env=dict(os.environ, TMPDIR=str(folder)), cwd=folder)

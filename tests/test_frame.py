@@ -305,19 +305,14 @@ print("fitted")
 def test_a_script_without_a_main_guard_fails_with_a_message_not_a_hang(tmp_path, guarded):
     """Spawned workers run an unguarded script again as they start; the pool must see them die
     (the frame's payload once blocked the parent writing to the spawn pipe) and say why."""
-    import os
-    import subprocess
-    import sys
     import textwrap
+
+    from helpers import run_script
 
     body = _UNGUARDED
     if guarded:
         body = 'if __name__ == "__main__":\n' + textwrap.indent(body, "    ")
-    script = tmp_path / "script.py"
-    script.write_text(body)
-    env = dict(os.environ, TMPDIR=str(tmp_path))
-    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env,
-                         cwd=tmp_path)
+    run = run_script(tmp_path, body)
     if guarded:
         assert run.returncode == 0, run.stderr
         assert "fitted" in run.stdout

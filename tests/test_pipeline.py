@@ -198,12 +198,10 @@ def test_fit_frames_warns_of_the_frames_that_failed(frames, tmp_path):
 def test_a_worker_that_dies_fails_its_frames_and_the_run_goes_on(tmp_path):
     """A worker killed (for memory, or an unguarded script's worker dying as it starts) fails
     its frames with the reason; the run's records keep every field of a failed frame."""
-    import os
-    import subprocess
-    import sys
+    from helpers import run_script
 
-    script = tmp_path / "script.py"
-    script.write_text(
+    done = run_script(
+        tmp_path,
         "import numpy as np\n"
         "from ipicl import presets, synth\n"
         "from ipicl.pipeline import run_frames\n"
@@ -214,9 +212,6 @@ def test_a_worker_that_dies_fails_its_frames_and_the_run_goes_on(tmp_path):
         "    np.save(p, img)\n"
         "run = run_frames(paths, system, workers=2, polish=False, ensemble=0, sweeps=1)\n"
         "print('failed', len(run.failed), run.failed[0]['reason'].split(':')[1].strip())\n")
-    env = dict(os.environ, TMPDIR=str(tmp_path))
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env,
-                          cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "failed 2 BrokenProcessPool" in done.stdout
 
