@@ -13,7 +13,8 @@ The paper optimises all 4N parameters of a frame at once. Here:
   with the bright one already in the model); a second sweep refits each particle's final stage
   with all the others in place from its previous estimate, the global diameter search's other
   basins screened again (the background changed); further sweeps run only the final stage, a
-  Gauss-Seidel polish of the cluster.
+  Gauss-Seidel polish of the cluster, and screen again the particles whose last screening
+  moved them to another basin (the basins were screened at the old place).
 * **Joint polish.** Last, a cluster of up to ``joint_max`` particles is refined on all its 4N
   parameters and the phases of its couplings at once, by Levenberg-Marquardt on the residual of
   the cluster's window (each d held to its fringe branch), and each particle's neighbouring
@@ -542,6 +543,9 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
         return _problem_among(img, system, boxes, i, [j for j in cluster if j != i and est.get(j) is not None],
                               est, coupling, st, u)
 
+    # particles whose last re-screen moved them to another diameter basin
+    moved = set()
+    basin = (st.d_range[1] - st.d_range[0]) / max(st.grid_steps - 1, 1)
     # a lone particle's problem does not change from sweep to sweep: one is enough
     for sweep in range(int(sweeps) if len(cluster) > 1 else 1):
         for i in order:
@@ -554,8 +558,13 @@ def _fit_cluster(img, system, boxes, cluster, st, u, sweeps, joint_max):
                 continue
             start = est.get(i) if sweep > 0 else None
             # later sweeps refine from the previous estimate; the second also screens the
-            # global diameter search's basins under the now complete background
-            fit = _solve(prob, st, ti, start=start, refine_only=start is not None, rescreen=sweep == 1)
+            # global diameter search's basins under the now complete background, and a later
+            # one again where that moved the particle to another basin: the basins were
+            # screened at the old place, and the place moves with d
+            again = sweep == 1 or i in moved
+            fit = _solve(prob, st, ti, start=start, refine_only=start is not None, rescreen=again)
+            if again and fit.status != "failed":
+                (moved.add if abs(fit.d - start[3]) > basin else moved.discard)(i)
             if fit.status != "failed" or fits.get(i) is None:
                 fits[i] = fit
                 est[i] = np.array([fit.x, fit.y, fit.z, fit.d])

@@ -751,6 +751,36 @@ def test_refit_from_a_wrong_basin_with_its_disc_in_place_screens_along_the_valle
     assert abs(fits[False].d - true_p[3]) > 10e-6
 
 
+@pytest.mark.slow
+def test_a_particle_moved_to_another_basin_by_its_re_screen_is_screened_again(monkeypatch):
+    # table 2, droplet frame 710 at +-5 px: particle 4 (48.1 um, half under its neighbours)
+    # came out of its box at 20.2 um; the second sweep's re-screen, from there, moved it to
+    # 33.9 um (status ok), its x a pixel over, where the frame's fit left it; screened again
+    # from 33.9 um, where its disc now sits, it finds its basin
+    from ipicl import frame
+    from ipicl.frame import _fit_cluster
+
+    system, img, truth, boxes = _droplet_frame(710)
+    cluster = [4, 8, 12, 18]
+    assert cluster in overlap_clusters(boxes, 5.0 + 4.0)
+    calls = []
+    solve = frame._solve
+
+    def recording(prob, st, t0, start=None, refine_only=False, rescreen=False):
+        fit = solve(prob, st, t0, start=start, refine_only=refine_only, rescreen=rescreen)
+        if prob.window == snippet_window(img.shape, boxes[4], 5.0) and rescreen:
+            calls.append((start[3], fit.d))
+        return fit
+
+    monkeypatch.setattr(frame, "_solve", recording)
+    fits = _fit_cluster(img, system, boxes, cluster, FitSettings(), 5.0, 3, 8)[0]
+    # two re-screens in the sweeps: the second from where the first moved it
+    assert len(calls) >= 2
+    assert abs(calls[0][1] - calls[0][0]) > 5e-6
+    assert calls[1][0] == calls[0][1]
+    assert abs(fits[4][0].d - truth.d[4]) < 1e-6
+
+
 def test_refit_from_an_estimate_a_few_speckles_off_in_y_scans_y_too():
     # the sweeps' refits that screen the basins again start from the estimate (refine_only):
     # one whose y missed the speckle-wide basin (750/14, 10 um = 2.2 speckles off) was refined
