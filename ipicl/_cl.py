@@ -59,16 +59,28 @@ def devices():
 
 _PROBE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
 
+#: seconds one trial run (``python -m ipicl._trial``) may take: a first build of the kernels
+#: included, on a slow CPU driver
+_TRIAL_TIMEOUT_S = 300
 
-@functools.lru_cache(maxsize=None)
+#: answers of :func:`build_problem`, by device, for this process
+_problems = {}
+
+
 def build_problem(device):
-    """Why ``device`` cannot build an OpenCL C program, or None where it can.
+    """Why ipicl's kernels cannot run on ``device``, or None where they can.
 
     A driver can list a device whose compiler then fails on every program: PoCL's LLVM on a
     CPU it does not know (an AMD EPYC host on 2026-12-20: ``error: unknown target CPU
-    'generic'``, pocl/pocl issue 1049: LLVM names an unknown host CPU "generic", which it then
-    rejects as a target, and no setting of PoCL's overrides it). One trial build of a one-line
-    kernel per device (memoised) says so before any real work.
+    'generic'``, pocl/pocl issue 1049). It can also build a one-line kernel and crash on the
+    real ones (an AMD EPYC host with AVX-512 on 2026-12-21: PoCL 3.0 compiles for ``znver3``
+    but links its AVX-512 builtin library, and render.cl's build dies of SIGSEGV). So a trial
+    build of a one-line kernel comes first, then a trial render in a child process (module
+    ``ipicl._trial``), twice, the second reading the driver's program cache, each image
+    compared with the numpy reference. The answer is memoised for this process and, keyed by
+    the driver, the device and ipicl's kernel sources, in ``trials.json`` under
+    ``$IPICL_CACHE_DIR`` (default ``$XDG_CACHE_HOME/ipicl``, else ``~/.cache/ipicl``), so a
+    machine pays the trial (seconds) once per driver and ipicl version.
 
     Parameters
     ----------
@@ -78,7 +90,8 @@ def build_problem(device):
     Returns
     -------
     str or None
-        The build log's last error line where the trial build fails, else None.
+        The build log's last error line where the trial build fails; the trial render's
+        problem (a crash names its signal and the step it killed); else None.
 
     Examples
     --------
@@ -86,6 +99,21 @@ def build_problem(device):
     >>> all(_cl.build_problem(d) is None or isinstance(_cl.build_problem(d), str) for d in _cl.devices())
     True
     """
+    if device not in _problems:
+        problem = _probe_problem(device)
+        if problem is None:
+            key = _trial_key(device)
+            memo = _read_trials()
+            if key in memo:
+                problem = memo[key]
+            else:
+                problem = _trial_problem(device)
+                _write_trial(key, problem)
+        _problems[device] = problem
+    return _problems[device]
+
+
+def _probe_problem(device):
     cl = _cl()
     try:
         cl.Program(cl.Context([device]), _PROBE).build()
@@ -96,10 +124,103 @@ def build_problem(device):
     return None
 
 
+def _trial_key(device):
+    """Driver, device and kernel sources: what a trial's answer depends on."""
+    import hashlib
+
+    h = hashlib.sha256()
+    parts = [device.platform.name, device.platform.version, device.name, device.version,
+             device.driver_version, device.extensions]
+    here = Path(__file__).resolve().parent
+    # the kernels and the host code that chooses their build options and launches them
+    parts += [kernel_source(n) for n in ("render", "tables")]
+    parts += [(here / f).read_text() for f in ("render.py", "_trial.py", "_cl.py")]
+    for part in parts:
+        h.update(part.encode("utf-8", "replace"))
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def _cache_dir():
+    base = os.environ.get("IPICL_CACHE_DIR")
+    if base:
+        return Path(base)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ipicl"
+
+
+def _read_trials():
+    import json
+
+    try:
+        memo = json.loads((_cache_dir() / "trials.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return memo if isinstance(memo, dict) else {}
+
+
+def _write_trial(key, problem):
+    """Add one answer to the on-disk memo; a cache that cannot be written only costs a trial."""
+    import json
+    import tempfile
+
+    memo = _read_trials()
+    memo[key] = problem
+    try:
+        folder = _cache_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, suffix=".tmp") as f:
+            json.dump(memo, f, indent=1)
+        os.replace(f.name, folder / "trials.json")
+    except OSError:
+        pass
+
+
+def _trial_command(index):
+    import sys
+
+    return [sys.executable, "-m", "ipicl._trial", str(index)]
+
+
+def _trial_problem(device):
+    """Run the trial render twice in child processes: the first problem found, else None."""
+    import signal
+    import subprocess
+
+    index = devices().index(device)
+    # the child imports this package as the parent does, installed or from the source tree
+    env = dict(os.environ, IPICL_OPENCL="1",
+               PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent.parent)]
+                                          + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    env.pop("PYOPENCL_CTX", None)
+    for attempt in ("first", "second (programs from the driver's cache)"):
+        try:
+            run = subprocess.run(_trial_command(index), env=env, capture_output=True, text=True,
+                                 timeout=_TRIAL_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            return f"the {attempt} trial render did not finish in {_TRIAL_TIMEOUT_S} s"
+        lines = [ln.strip() for ln in run.stdout.splitlines() if ln.strip()]
+        last = lines[-1] if lines else "starting"
+        if last.startswith("problem: "):
+            return last[len("problem: "):] + f" ({attempt} trial)"
+        if run.returncode < 0:
+            try:
+                name = signal.Signals(-run.returncode).name
+            except ValueError:
+                name = f"signal {-run.returncode}"
+            return f"the driver crashed ({name}) in the {attempt} trial render, {last}"
+        if run.returncode != 0 or last != "ok":
+            err = [ln.strip() for ln in run.stderr.splitlines() if ln.strip()]
+            return (f"the {attempt} trial render failed (exit status {run.returncode}): "
+                    f"{err[-1] if err else last}")
+    return None
+
+
 def _unusable(device):
+    memo = _cache_dir() / "trials.json"
+    again = f"; the answer is kept in {memo}: remove it to try again" if memo.is_file() else ""
     return OpenCLUnavailable(
-        f"OpenCL device {device.name.strip()!r} cannot build programs ({build_problem(device)}): choose "
-        "another (--device, PYOPENCL_CTX) or set IPICL_OPENCL=0 for the numpy reference path")
+        f"OpenCL device {device.name.strip()!r} cannot run ipicl's kernels ({build_problem(device)}): choose "
+        f"another (--device, PYOPENCL_CTX) or set IPICL_OPENCL=0 for the numpy reference path{again}")
 
 
 @functools.lru_cache(maxsize=None)
@@ -204,18 +325,22 @@ def build(queue, name, defines, fast_math=False):
     options = tuple(f"-D{k}={v}" for k, v in sorted(defines.items()))
     if fast_math:
         options += ("-cl-fast-relaxed-math",)
-    try:
-        return _build(queue.context, name, options)
-    except _cl().Error:
-        # a queue made elsewhere on a device that builds nothing: say so, not the kernel's log
-        if build_problem(queue.device) is not None:
-            raise _unusable(queue.device) from None
-        raise
+    # a queue made elsewhere on a device whose trial failed: say so, before the driver crashes
+    if build_problem(queue.device) is not None:
+        raise _unusable(queue.device)
+    return _build(queue.context, name, options)
 
 
 @functools.lru_cache(maxsize=None)
 def _kernel(program, kernel_name):
     cl = _cl()
+    if kernel_name not in program.kernel_names.split(";"):
+        # PoCL 3.0 read float16 programs back from its kernel cache without their kernels
+        raise OpenCLUnavailable(
+            f"kernel {kernel_name!r} is missing from the program the driver built on "
+            f"{program.devices[0].name.strip()!r} (it lists {program.kernel_names!r}): its program cache may "
+            "be stale or broken (PoCL: remove ~/.cache/pocl/kcache or set POCL_KERNEL_CACHE=0); "
+            "IPICL_OPENCL=0 selects the numpy reference path")
     return cl.Kernel(program, kernel_name)
 
 

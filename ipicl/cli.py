@@ -49,7 +49,7 @@ def cmd_info(args):
         return 1
     print("OpenCL devices:")
     for i, platform, name, kind, units, fp64, problem in rows:
-        builds = "builds programs" if problem is None else f"CANNOT build programs: {problem}"
+        builds = "runs the kernels" if problem is None else f"CANNOT run the kernels: {problem}"
         print(f"  [{i}] {name}  ({kind}, {units} compute units, fp64: {'yes' if fp64 else 'no'}, {builds})  "
               f"platform: {platform}")
     try:

@@ -12,7 +12,7 @@ from ipicl import _cl  # noqa: E402
 
 
 def _no_usable_device():
-    """Why no OpenCL device here can build programs, or None where one can (or OpenCL is off)."""
+    """Why no OpenCL device here can run the kernels, or None where one can (or OpenCL is off)."""
     if not _cl.opencl_enabled():
         return None
     problems = [(d.name.strip(), _cl.build_problem(d)) for d in _cl.devices()]
@@ -21,9 +21,10 @@ def _no_usable_device():
     return None
 
 
-# where every device listed fails to build (PoCL's LLVM on a CPU it does not know), the tests
-# of the default backend take the numpy path, as a user would with IPICL_OPENCL=0; the
-# per-device tests are skipped with the build error, and pytest's header says so
+# where every device listed fails its trial (PoCL's LLVM on a CPU it does not know, or a driver
+# that crashes on the kernels), the tests of the default backend take the numpy path, as a user
+# would with IPICL_OPENCL=0; the per-device tests are skipped with the trial's answer, and
+# pytest's header says so
 _UNUSABLE = _no_usable_device()
 if _UNUSABLE:
     os.environ["IPICL_OPENCL"] = "0"
@@ -31,13 +32,13 @@ if _UNUSABLE:
 
 def pytest_report_header(config):
     if _UNUSABLE:
-        return f"OpenCL: no device builds programs ({_UNUSABLE}); tests run with IPICL_OPENCL=0"
+        return f"OpenCL: no device runs the kernels ({_UNUSABLE}); tests run with IPICL_OPENCL=0"
     return None
 
 
 def _device_params():
     if _UNUSABLE:
-        return [pytest.param(None, marks=pytest.mark.skip(reason=f"no OpenCL device builds programs: {_UNUSABLE}"))]
+        return [pytest.param(None, marks=pytest.mark.skip(reason=f"no OpenCL device runs the kernels: {_UNUSABLE}"))]
     if not _cl.opencl_enabled():
         return [pytest.param(None, marks=pytest.mark.skip(reason="OpenCL turned off (IPICL_OPENCL=0)"))]
     found = _cl.devices()
@@ -48,7 +49,7 @@ def _device_params():
     params = []
     for i in indices:
         problem = _cl.build_problem(found[i])
-        marks = [pytest.mark.skip(reason=f"{found[i].name.strip()} cannot build OpenCL programs: {problem}")] \
+        marks = [pytest.mark.skip(reason=f"{found[i].name.strip()} cannot run the kernels: {problem}")] \
             if problem else []
         params.append(pytest.param(i, id=f"dev{i}-{found[i].name.strip()[:24]}", marks=marks))
     return params
