@@ -80,7 +80,8 @@ def build_problem(device):
     compared with the numpy reference. The answer is memoised for this process and, keyed by
     the driver, the device and ipicl's kernel sources, in ``trials.json`` under
     ``$IPICL_CACHE_DIR`` (default ``$XDG_CACHE_HOME/ipicl``, else ``~/.cache/ipicl``), so a
-    machine pays the trial (seconds) once per driver and ipicl version.
+    machine pays the trial (seconds; minutes where the driver crashes slowly) once per driver
+    and version of the kernels.
 
     Parameters
     ----------
