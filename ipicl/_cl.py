@@ -179,7 +179,12 @@ def _write_trial(key, problem):
 def _trial_command(index):
     import sys
 
-    return [sys.executable, "-m", "ipicl._trial", str(index)]
+    # the child imports this copy of the package, installed or from a source tree; a folder
+    # already on the path keeps its place (site-packages does not move ahead of the stdlib)
+    home = str(Path(__file__).resolve().parent.parent)
+    code = (f"import sys; home = {home!r}; sys.path.insert(0, home) if home not in sys.path else None; "
+            f"from ipicl._trial import main; sys.exit(main([{str(index)!r}]))")
+    return [sys.executable, "-c", code]
 
 
 def _trial_problem(device):
@@ -188,10 +193,7 @@ def _trial_problem(device):
     import subprocess
 
     index = devices().index(device)
-    # the child imports this package as the parent does, installed or from the source tree
-    env = dict(os.environ, IPICL_OPENCL="1",
-               PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent.parent)]
-                                          + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    env = dict(os.environ, IPICL_OPENCL="1")
     env.pop("PYOPENCL_CTX", None)
     for attempt in ("first", "second (programs from the driver's cache)"):
         try:

@@ -1,6 +1,6 @@
 """A trial run of ipicl's kernels on one OpenCL device, in a process of its own.
 
-``python -m ipicl._trial INDEX`` renders a small two-particle frame on device ``INDEX`` of
+``python -m ipicl._trial INDEX`` (or ``main([INDEX])``) renders a small two-particle frame on device ``INDEX`` of
 ``_cl.devices()`` in every precision the device offers and compares each image with the float64
 numpy reference. It prints one line per step it starts (``trying ...``), flushed, so that a
 driver crash names the step it killed, and last a line ``ok`` or ``problem: ...``.
