@@ -164,6 +164,7 @@ def _write_trial(key, problem):
     import json
     import tempfile
 
+    # read again: another process may have added its own device's answer since
     memo = _read_trials()
     memo[key] = problem
     try:
@@ -337,14 +338,17 @@ def build(queue, name, defines, fast_math=False):
 @functools.lru_cache(maxsize=None)
 def _kernel(program, kernel_name):
     cl = _cl()
-    if kernel_name not in program.kernel_names.split(";"):
+    try:
+        return cl.Kernel(program, kernel_name)
+    except cl.LogicError as exc:
+        if exc.code != cl.status_code.INVALID_KERNEL_NAME:
+            raise
         # PoCL 3.0 read float16 programs back from its kernel cache without their kernels
         raise OpenCLUnavailable(
             f"kernel {kernel_name!r} is missing from the program the driver built on "
             f"{program.devices[0].name.strip()!r} (it lists {program.kernel_names!r}): its program cache may "
             "be stale or broken (PoCL: remove ~/.cache/pocl/kcache or set POCL_KERNEL_CACHE=0); "
-            "IPICL_OPENCL=0 selects the numpy reference path")
-    return cl.Kernel(program, kernel_name)
+            "IPICL_OPENCL=0 selects the numpy reference path") from None
 
 
 def kernel(queue, name, kernel_name, defines, fast_math=False):
