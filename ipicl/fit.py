@@ -86,9 +86,13 @@ class FitSettings:
         residual's basins along that valley (``_valley_starts``): a droplet from a frame at
         +-5 px could sit in a basin 13-14 um small with x a pixel over, where the refits
         screened the true diameter at the wrong basin's x.
-        ``"auto"``: where ``box_uncertainty_px >= WIDE_BOX_PX``. Table 2 at +-5 px: d outliers
-        33 -> 25 of 200 for 32 % more time per frame; at +-1 px it changed no outlier count
-        (17) for 35 % more time, hence off there (bench/results/table2_low_noise*.md).
+        ``"auto"``: where ``box_uncertainty_px >= WIDE_BOX_PX``, and in a frame's searches again
+        from the box of a particle its model leaves unexplained (``fit_frame``'s restarts and
+        boundary pass), whose first search from that box ended in a wrong basin. Table 2 at
+        +-5 px: d outliers 33 -> 25 of 200 for 32 % more time per frame; at +-1 px it changed no
+        outlier count (17) for 35 % more time, hence off there for the first search
+        (bench/results/table2_low_noise*.md; on again in every search, 2026-12-21: 15 -> 16 for
+        16 % more time, bench/results/latency_wide_box_bubbles_1px.md).
     local_algorithm : str
         nlopt local optimiser: one of ``LOCAL_ALGORITHMS``.
     xtol : float

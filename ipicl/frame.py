@@ -33,7 +33,7 @@ The paper optimises all 4N parameters of a frame at once. Here:
 
 import concurrent.futures
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import functools
 import time
 
@@ -670,6 +670,13 @@ def _joint_uncertainty(joint, live, est, fits, coupling):
                                for k, v in zip("xyzd", row)}
 
 
+def _restart_settings(st):
+    """Settings of a search again from the box of a particle the model leaves unexplained: the
+    wide-box searches on (``wide_box_search="auto"`` whatever the box uncertainty), since the
+    first search from this box already ended in a wrong basin."""
+    return replace(st, wide_box_search=True) if st.wide_box_search == "auto" else st
+
+
 def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, poor):
     """Search again from its box each particle ``poor`` of a jointly polished cluster, those
     whose snippet the model leaves unexplained (chi-square excess above ``RESTART_SIGMA``), the
@@ -694,10 +701,12 @@ def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, po
         return _problem_among(img, system, boxes, i, [j for j in cluster if j != i and est.get(j) is not None],
                               est, coupling, st, u)
 
+    st_wide = _restart_settings(st)
+
     def restarted(i):
         prob = problem(i)
         prob.evals = fits[i].evaluations
-        return prob, _solve(prob, st, time.perf_counter() - fits[i].seconds)
+        return prob, _solve(prob, st_wide, time.perf_counter() - fits[i].seconds)
 
     def adopt(values, betas, t_start):
         _adopt(problem, st, live, est, fits, coupling, values, betas, t_start)
@@ -792,7 +801,7 @@ def _boundary_refit(img, system, boxes, i, others, est, coupling, old, st, u, no
     prob.evals = old.evaluations
     fit = _solve(prob, st, ti - old.seconds, start=est[i], refine_only=True, rescreen=True)
     if noise_var is not None and _excess(img, boxes[i], u, f_old, noise_var) > restart_sigma:
-        again = _solve(prob, st, ti - old.seconds)
+        again = _solve(prob, _restart_settings(st), ti - old.seconds)
         if again.status != "failed" and (fit.status == "failed"
                                          or again.mismatch["residual"] < fit.mismatch["residual"]):
             fit = again

@@ -661,6 +661,42 @@ def test_restart_sigma_sets_which_particles_are_restarted():
     assert len(low.timings["restarts"]) == 1
 
 
+def test_searches_again_from_a_box_run_the_wide_box_searches_whatever_the_box(monkeypatch):
+    """A particle the model leaves unexplained is searched again from its box (a cluster's
+    restarts, the boundary pass); its first search from that box ended in a wrong basin, so
+    the second runs the wide-box searches also where the box's uncertainty (+-1 px here) has
+    them off. A setting the user gives is kept as given."""
+    from ipicl import frame
+
+    img, system, boxes, sub = _table2_subframe(760, [1, 2, 18])
+    seen = []
+    solve = frame._solve
+
+    def recording(prob, st, t0, start=None, **kw):
+        if start is None:
+            seen.append(st.wide_box_search)
+        return solve(prob, st, t0, start=start, **kw)
+
+    monkeypatch.setattr(frame, "_solve", recording)
+    res = ipicl.fit_frame(img, system, boxes, noise_var=0.001)
+    assert len(res.timings["restarts"]) == 1
+    # the sweeps' three searches from the boxes as set, the restart's wide
+    assert seen.count("auto") == 3 and seen.count(True) >= 1 and set(seen) == {"auto", True}
+    for given in (True, False):
+        assert frame._restart_settings(FitSettings(wide_box_search=given)).wide_box_search is given
+
+
+@pytest.mark.slow
+def test_restart_from_a_one_pixel_box_brings_a_dim_pi_under_its_neighbours_into_its_basin():
+    """Table 2, frame 790 at +-1 px: a 36.9 um bubble (particle 13) almost wholly under its
+    neighbours' PIs (IoA 0.86) came out 48 um large, a d outlier, while the searches again from
+    its box ran as the first one did; with the wide-box searches in them it comes out 8 um
+    small, within the benchmark's 10 um."""
+    img, system, boxes, sub = _table2_subframe(790, list(range(20)))
+    res = ipicl.fit_frame(img, system, boxes, workers=2)
+    assert abs(res.particles.d[13] - sub.d[13]) < 10e-6, (res.particles.d[13] - sub.d[13]) * 1e6
+
+
 def _droplet_frame(seed):
     """Frame ``seed`` of table 2 with droplets (bench/table2.py --system single_lens@60, noise
     0.001) and its +-5 px boxes (the benchmark's draws): (system, image, truth, boxes)."""
