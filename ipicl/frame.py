@@ -44,7 +44,7 @@ from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
                   _solve, _gauss_newton_covariance, piston_phase, snippet_window)
-from .render import footprints, render, render_each
+from .render import abs2, footprints, render, render_each
 from .scene import Emitters, Particles
 
 __all__ = ["fit_frame", "FrameFit", "overlap_clusters"]
@@ -138,11 +138,13 @@ def _background(system, shape, window, others, st, coupling=None):
     fields = render_each(system, Emitters(em.x, em.y, em.z, em.amplitude, local), shape, mode="field", **kw)
     own = field = 0
     for g, f in zip(present, fields):
-        own = own + f.real ** 2 + f.imag ** 2
+        # (own + re^2) + im^2, in that order: the rounding of the sum as it always was
+        own = own + np.multiply(f.real, f.real)
+        own += np.multiply(f.imag, f.imag)
         if coupling is not None:
             f = f * np.exp(1j * (np.angle(coupling[g]) - piston_phase(system, others.x[g], others.z[g])))
         field = field + f
-    return _Background(field, field.real ** 2 + field.imag ** 2, render(system, em, shape, mode=mode, **kw), own)
+    return _Background(field, abs2(field), render(system, em, shape, mode=mode, **kw), own)
 
 
 @dataclass
@@ -236,7 +238,7 @@ class _Joint:
         for k, (x, y, z, d) in enumerate(rows):
             fk = self.field(rows[k]) if fields is None else fields[k]
             f = f + fk * (self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
-        sim = f.real ** 2 + f.imag ** 2
+        sim = abs2(f)
         return np.sqrt(sim) if self.st.observable == "modulus" else sim
 
     def residual(self, v):
@@ -300,7 +302,7 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
     def evaluate(p, psi, fields):
         c = amp * np.exp(1j * psi)
         tot = c @ fields
-        sim = tot.real ** 2 + tot.imag ** 2
+        sim = abs2(tot)
         if modulus:
             sim = np.sqrt(sim)
         a, b = mismatch.fit_gain_offset(sim[None], obs)

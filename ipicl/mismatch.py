@@ -23,6 +23,8 @@ import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage
 
+from .render import abs2
+
 __all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch",
            "glare_columns", "phase_free_mismatch"]
 
@@ -339,7 +341,7 @@ def glare_columns(fields):
     fields = np.asarray(fields)
     k = fields.shape[-3]
     cols = np.empty(fields.shape[:-3] + (1 + k * (k - 1),) + fields.shape[-2:])
-    cols[..., 0, :, :] = (fields.real ** 2 + fields.imag ** 2).sum(axis=-3)
+    cols[..., 0, :, :] = abs2(fields).sum(axis=-3)
     j = 1
     for a in range(k):
         for b in range(a + 1, k):

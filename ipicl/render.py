@@ -177,6 +177,14 @@ class _Geometry:
         return self.index.size
 
 
+def abs2(z):
+    """``z.real ** 2 + z.imag ** 2`` of a complex array, rounded the same, in one pass per term:
+    numpy's ``**`` on the strided ``.real`` and ``.imag`` views is several times slower."""
+    out = np.multiply(z.real, z.real)
+    out += np.multiply(z.imag, z.imag)
+    return out
+
+
 def _table(c, q, u0, du, j0, n, phase=None):
     """c * exp(-q (u0 + du (j0 + j))^2) for j < n, times ``phase`` (n,) if given; c, q of shape
     (L,) -> (L, n) complex128."""
@@ -231,11 +239,11 @@ def _render_numpy(geo, mode, groups=None, n_groups=1):
         if coherent:
             view += f
         elif mode == "incoherent_intensity":
-            view += f.real ** 2 + f.imag ** 2
+            view += abs2(f)
         else:
             view += np.abs(f)
     if mode == "intensity":
-        return acc.real ** 2 + acc.imag ** 2
+        return abs2(acc)
     if mode == "modulus":
         return np.abs(acc)
     return acc
