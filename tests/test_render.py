@@ -293,3 +293,15 @@ def test_render_each_on_opencl_matches_the_numpy_batch(queue):
         assert rel_l2(a, b) <= RENDER_RTOL["double"]
     with pytest.raises(ValueError, match="backend"):
         ipicl.render_each(system, scene, (140, 160), backend="cuda")
+
+
+@pytest.mark.parametrize("view", [np.s_[...], np.s_[1, 3:90, 2:77], np.s_[0, 5, :], np.s_[:, ::3, 1::2]])
+def test_abs2_rounds_as_real_squared_plus_imag_squared(view):
+    # the fits are the same bit for bit only if |z|^2 is rounded as it always was
+    from ipicl.render import abs2
+
+    rng = np.random.default_rng(5)
+    z = (rng.standard_normal((3, 97, 83)) + 1j * rng.standard_normal((3, 97, 83))) * 10.0 ** rng.uniform(-8, 8, (3, 97, 83))
+    v = z[view]
+    assert np.array_equal(abs2(v), v.real ** 2 + v.imag ** 2)
+    assert abs2(v).shape == v.shape
