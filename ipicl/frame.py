@@ -202,7 +202,7 @@ class _Joint:
     number per particle index) in place of its piston phase, held fixed.
     """
 
-    def __init__(self, img, system, boxes, cluster, coupling, st, u):
+    def __init__(self, img, system, boxes, cluster, coupling, st, u, held=()):
         probs = [_Problem(img, system, boxes[i], u, st) for i in cluster]
         wins = [p.window for p in probs]
         r0, c0 = min(w[0] for w in wins), min(w[1] for w in wins)
@@ -218,6 +218,13 @@ class _Joint:
         # which particles' box discs (grown as for the clustering) touch which
         touching = _touching([boxes[i] for i in cluster], u + _RING_MARGIN_PX)
         self.neighbours = [list(np.nonzero(row)[0]) for row in touching]
+        self.fixed = 0
+        if len(held):
+            # particles of the cluster held in place: their field (couplings applied) on the window
+            rows, betas = np.array([e for e, _ in held], float), [b for _, b in held]
+            bg = _background(system, img.shape, self.window, Particles(*rows.T), st, betas)
+            if bg is not None:
+                self.fixed = bg.field
 
     def field(self, row):
         """Field (M, N), complex, of one particle (x, y, z, d) on the window, as rendered."""
@@ -234,7 +241,7 @@ class _Joint:
         """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4)); ``fields``:
         their :meth:`field`, where already rendered."""
         rows = np.reshape(v, (-1, 4))
-        f = 0
+        f = self.fixed
         for k, (x, y, z, d) in enumerate(rows):
             fk = self.field(rows[k]) if fields is None else fields[k]
             f = f + fk * (self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
@@ -299,9 +306,13 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
         f *= np.exp(-1j * piston_phase(system, row[0], row[2]))
         return f
 
+    fixed = np.ravel(joint.fixed) if np.ndim(joint.fixed) else None
+
     def evaluate(p, psi, fields):
         c = amp * np.exp(1j * psi)
         tot = c @ fields
+        if fixed is not None:
+            tot += fixed
         sim = abs2(tot)
         if modulus:
             sim = np.sqrt(sim)
@@ -679,7 +690,7 @@ def _restart_settings(st):
     return replace(st, wide_box_search=True) if st.wide_box_search == "auto" else st
 
 
-def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, poor):
+def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, poor, joint_max=None):
     """Search again from its box each particle ``poor`` of a jointly polished cluster, those
     whose snippet the model leaves unexplained (chi-square excess above ``RESTART_SIGMA``), the
     others in place; kept where the cluster's joint residual drops.
@@ -692,6 +703,11 @@ def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, po
     its box with its neighbours in place it is found within 2 um). A second round follows where
     the first moved any: its restarts ran with the later ones still wrong (frame 700 at +-5 px,
     a cluster of three mutually wrong bubbles: found after two rounds, not one).
+
+    A cluster of more than ``joint_max`` particles (no joint polish: its cost grows with the
+    square of the size) is restarted a poor particle at a time, the judge being its group: it
+    and the particles whose box discs touch its own, the most overlapping first, up to
+    ``joint_max``, fitted jointly with the rest of the cluster held as a fixed field.
 
     Returns ``{i: (fit, estimate, coupling)}`` and the wall time, as :func:`_fit_cluster`.
     """
@@ -710,13 +726,31 @@ def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, po
         prob.evals = fits[i].evaluations
         return prob, _solve(prob, st_wide, time.perf_counter() - fits[i].seconds)
 
-    def adopt(values, betas, t_start):
-        _adopt(problem, st, live, est, fits, coupling, values, betas, t_start)
+    if joint_max is None or len(live) <= joint_max:
+        groups = [(live, poor)]
+    else:
+        groups = [(_group_of(boxes, i, live, u, joint_max), [i]) for i in poor]
+    for members, restart in groups:
+        held = [j for j in live if j not in members]
 
-    joint = _Joint(img, system, boxes, live, coupling, st, u)
-    _keep_if_lower(joint, live, est, fits, coupling, adopt, restarted, poor, rounds=_RESTART_ROUNDS)
-    _joint_uncertainty(joint, live, est, fits, coupling)
+        def adopt(values, betas, t_start, members=members):
+            _adopt(problem, st, members, est, fits, coupling, values, betas, t_start)
+
+        joint = _Joint(img, system, boxes, members, coupling, st, u, held=[(est[j], coupling[j]) for j in held])
+        _keep_if_lower(joint, members, est, fits, coupling, adopt, restarted, restart, rounds=_RESTART_ROUNDS)
+        if not held:
+            _joint_uncertainty(joint, members, est, fits, coupling)
     return {i: (fits[i], est.get(i), coupling[i]) for i in cluster}, time.perf_counter() - tc
+
+
+def _group_of(boxes, i, live, u, size):
+    """Particle i and the particles of ``live`` whose box discs (grown as for the clustering)
+    touch its own, the nearest first, at most ``size`` in all."""
+    others = [j for j in live if j != i]
+    touch = _touching([boxes[i]] + [boxes[j] for j in others], u + _RING_MARGIN_PX)[0, 1:]
+    near = [j for j, t in zip(others, touch) if t]
+    near.sort(key=lambda j: np.hypot(boxes[j].x_px - boxes[i].x_px, boxes[j].y_px - boxes[i].y_px))
+    return [i] + near[:size - 1]
 
 
 def _intruders(shape, boxes, clusters, u, margin_px):
@@ -851,7 +885,7 @@ def _run_here(fn, *args):
 
 def _restart_task(cluster, fits, est, coupling, poor):
     w = _WORKER
-    return _restart_cluster(*w["args"], cluster, fits, est, coupling, w["st"], w["rest"][0], poor)
+    return _restart_cluster(*w["args"], cluster, fits, est, coupling, w["st"], w["rest"][0], poor, w["rest"][2])
 
 
 def _excesses(img, boxes, u, fits, noise_var):
@@ -1023,7 +1057,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         """The unexplained particles of cluster ``c`` where it is jointly polished, else []."""
         live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
         poor = [i for i in live if excess[i] > restart_sigma]
-        return poor if st.polish and 2 <= len(live) <= joint_max else []
+        return poor if st.polish and len(live) >= 2 and joint_max >= 2 else []
 
     def args(c):
         return c, {i: fits[i] for i in c}, {i: est[i] for i in c}, {i: coupling[i] for i in c}
@@ -1034,12 +1068,12 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             submit = _run_here
             fit_task, restart_task, boundary_task = (functools.partial(f, img, system, boxes) for f in
                                                      (_fit_cluster, _restart_cluster, _boundary_refit))
-            fit_args, local_args = (st, u, sweeps, joint_max), (st, u)
+            fit_args, local_args, restart_tail = (st, u, sweeps, joint_max), (st, u), (joint_max,)
         else:
             pool = stack.enter_context(process_pool(workers, _init_worker,
                                                     (img, system, boxes, settings, u, sweeps, joint_max)))
             submit, fit_task, restart_task, boundary_task = pool.submit, _cluster_task, _restart_task, _boundary_task
-            fit_args = local_args = ()
+            fit_args = local_args = restart_tail = ()
         # A cluster's restarts depend on its own fits only, and the gate on the frame's median
         # excess can be decided before every cluster is solved (_explained_already): the solved
         # clusters' restarts start then, ahead of the clusters not started yet, so the biggest
@@ -1056,7 +1090,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
             while len(running) < workers and (ready or waiting):
                 if ready:
                     k, poor = ready.pop(0)
-                    job = submit(restart_task, *args(clusters[k]), *local_args, poor)
+                    job = submit(restart_task, *args(clusters[k]), *local_args, poor, *restart_tail)
                 else:
                     k = waiting.pop(0)
                     job = submit(fit_task, clusters[k], *fit_args)
