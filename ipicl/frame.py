@@ -967,7 +967,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         Growth of each box disc for the clustering; default ``box_uncertainty_px + 4``.
     joint_max : int
         Clusters of 2 to ``joint_max`` particles get a final joint polish of all their
-        parameters (0: none). The cost grows with the square of the cluster size.
+        parameters (0: none). The cost grows with the square of the cluster size. A larger
+        cluster's restarts (below) are judged on groups of at most ``joint_max``.
     workers : int
         Local processes the overlap clusters, their restarts and the boundary refits are shared
         out to (1: this process). Each task is independent of the others running beside it, so
@@ -981,7 +982,9 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     restarts : bool
         Search a particle again from its box, with the others in place, where the model of its
         cluster leaves its snippet unexplained at the pixel noise (chi-square excess above
-        ``restart_sigma`` of its standard deviations); kept where the cluster's residual drops.
+        ``restart_sigma`` of its standard deviations); kept where the cluster's residual drops
+        (in a cluster of more than ``joint_max``: the residual of the particle's group, it and
+        its touching neighbours fitted jointly, the rest of the cluster held in place).
         This runs only where the model explains the frame's typical particle (median excess
         below ``EXCESS_SIGMA`` over the particles whose snippet holds no PI of another
         cluster; not the case on real frames, whose optics the model approximates), a solved

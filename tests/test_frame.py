@@ -1,3 +1,5 @@
+import functools
+
 import numpy as np
 import pytest
 
@@ -80,6 +82,31 @@ def test_joint_batched_fields_equal_one_render_each():
     for k, row in enumerate(rows):
         one = joint.field(row)
         assert np.linalg.norm(batched[k] - one) <= 1e-12 * np.linalg.norm(one)
+
+
+def test_joint_with_particles_held_equals_the_joint_of_all_on_its_window():
+    """A cluster larger than joint_max is restarted a group at a time, the rest of the cluster
+    held as a fixed field: the group's model is then the whole cluster's on the group's window."""
+    from ipicl.frame import _joint_lm
+
+    system = presets.bubble_tank()
+    shape = (200, 240)
+    img, truth = synth.dense_frame(system, n=4, shape=shape, seed=5, noise_var=0.001)
+    boxes = true_boxes(system, truth, shape)
+    rows = np.c_[truth.x, truth.y, truth.z, truth.d] + np.array([1e-6, -2e-6, 4e-6, 0.05e-6])
+    coupling = {i: 0.8 * np.exp(0.3j * i) for i in range(4)}
+    st = FitSettings()
+    full = _Joint(img, system, boxes, [0, 1, 2, 3], coupling, st, 1.0)
+    group = _Joint(img, system, boxes, [0, 1], coupling, st, 1.0, held=[(rows[j], coupling[j]) for j in (2, 3)])
+    assert np.ndim(group.fixed) == 2  # the held PIs reach the group's window
+    r0, c0, nr, nc = group.window
+    R0, C0 = full.window[:2]
+    whole = full.image(rows)[r0 - R0:r0 - R0 + nr, c0 - C0:c0 - C0 + nc]
+    assert np.linalg.norm(group.image(rows[:2]) - whole) <= 1e-12 * np.linalg.norm(whole)
+    # the joint fit sees the held field too: its residual is the group's at its result
+    est, beta, f = _joint_lm(group, rows[:2], [coupling[0], coupling[1]], iterations=2)
+    group.beta = list(beta)
+    assert np.isclose(f, group.residual(est.ravel()), rtol=1e-9)
 
 
 def test_bad_joint_max():
@@ -692,9 +719,26 @@ def test_restart_from_a_one_pixel_box_brings_a_dim_pi_under_its_neighbours_into_
     neighbours' PIs (IoA 0.86) came out 48 um large, a d outlier, while the searches again from
     its box ran as the first one did; with the wide-box searches in them it comes out 8 um
     small, within the benchmark's 10 um."""
-    img, system, boxes, sub = _table2_subframe(790, list(range(20)))
-    res = ipicl.fit_frame(img, system, boxes, workers=2)
+    res, sub = _fit_table2_790()
     assert abs(res.particles.d[13] - sub.d[13]) < 10e-6, (res.particles.d[13] - sub.d[13]) * 1e6
+
+
+@pytest.mark.slow
+def test_restart_in_a_cluster_larger_than_joint_max_judged_on_its_group():
+    """Table 2, frame 790 at +-1 px: particle 16 (a 221.5 um bubble, IoA 0.88) is in a cluster
+    of nine, above joint_max=8, which had no restarts: it came out 14.1 um large. Restarted
+    from its box and judged on its group (its touching neighbours jointly fitted, the rest of
+    the cluster held), it comes out within 10 um."""
+    res, sub = _fit_table2_790()
+    assert max(len(c) for c in res.clusters) > 8  # the case: a cluster above joint_max
+    assert abs(res.particles.d[16] - sub.d[16]) < 10e-6, (res.particles.d[16] - sub.d[16]) * 1e6
+
+
+@functools.lru_cache(maxsize=1)
+def _fit_table2_790():
+    """``fit_frame`` of table 2's frame 790 with its +-1 px boxes (two slow tests judge it)."""
+    img, system, boxes, sub = _table2_subframe(790, list(range(20)))
+    return ipicl.fit_frame(img, system, boxes, workers=2), sub
 
 
 def _droplet_frame(seed):
