@@ -706,7 +706,7 @@ def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, po
 
     A cluster of more than ``joint_max`` particles (no joint polish: its cost grows with the
     square of the size) is restarted a poor particle at a time, the judge being its group: it
-    and the particles whose box discs touch its own, the most overlapping first, up to
+    and the particles whose box discs touch its own, the nearest first, up to
     ``joint_max``, fitted jointly with the rest of the cluster held as a fixed field.
 
     Returns ``{i: (fit, estimate, coupling)}`` and the wall time, as :func:`_fit_cluster`.
