@@ -218,7 +218,7 @@ class _Joint:
         # which particles' box discs (grown as for the clustering) touch which
         touching = _touching([boxes[i] for i in cluster], u + _RING_MARGIN_PX)
         self.neighbours = [list(np.nonzero(row)[0]) for row in touching]
-        self.fixed = 0
+        self.fixed = None
         if len(held):
             # particles of the cluster held in place: their field (couplings applied) on the window
             rows, betas = np.array([e for e, _ in held], float), [b for _, b in held]
@@ -241,7 +241,7 @@ class _Joint:
         """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4)); ``fields``:
         their :meth:`field`, where already rendered."""
         rows = np.reshape(v, (-1, 4))
-        f = self.fixed
+        f = 0 if self.fixed is None else self.fixed
         for k, (x, y, z, d) in enumerate(rows):
             fk = self.field(rows[k]) if fields is None else fields[k]
             f = f + fk * (self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
@@ -306,7 +306,7 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
         f *= np.exp(-1j * piston_phase(system, row[0], row[2]))
         return f
 
-    fixed = np.ravel(joint.fixed) if np.ndim(joint.fixed) else None
+    fixed = None if joint.fixed is None else joint.fixed.ravel()
 
     def evaluate(p, psi, fields):
         c = amp * np.exp(1j * psi)
