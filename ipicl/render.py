@@ -179,7 +179,18 @@ class _Geometry:
 
 def abs2(z):
     """``z.real ** 2 + z.imag ** 2`` of a complex array, rounded the same, in one pass per term:
-    numpy's ``**`` on the strided ``.real`` and ``.imag`` views is several times slower."""
+    numpy's ``**`` on the strided ``.real`` and ``.imag`` views is several times slower.
+
+    Parameters
+    ----------
+    z : ndarray of shape (...), complex
+        Fields (any unit u).
+
+    Returns
+    -------
+    ndarray of shape (...), float64
+        Their squared moduli (u^2).
+    """
     out = np.multiply(z.real, z.real)
     out += np.multiply(z.imag, z.imag)
     return out
