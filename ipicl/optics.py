@@ -43,7 +43,7 @@ def propagation(thickness, n=1.0):
 
     Examples
     --------
-    >>> propagation(0.1, 1.333)[0, 1]  # reduced distance t/n
+    >>> float(propagation(0.1, 1.333)[0, 1])  # reduced distance t/n
     0.07501875468867217
     """
     t = np.asarray(thickness, dtype=np.float64)
@@ -362,7 +362,7 @@ class OpticalSystem:
         --------
         >>> from ipicl import presets
         >>> s = presets.bubble_tank()
-        >>> abs(s.abcd(0.0)[0, 1]) < 1e-12   # B_tot = 0 in focus
+        >>> bool(abs(s.abcd(0.0)[0, 1]) < 1e-12)   # B_tot = 0 in focus
         True
         """
         return self.m2(axis) @ self.m1(z, axis)
@@ -425,7 +425,8 @@ class OpticalSystem:
         ----------
         d_pi : float or ndarray
             PI diameter on the sensor (m), >= 0 and below the largest diameter reachable on that
-            side (``D_a * s / b_f`` beyond focus).
+            side (``D_a * s / b_f`` beyond focus); for an astigmatic system above the mean
+            diameter at the farther focus on that side (nearer focus it does not fix z).
         side : {1, -1}
             1: beyond the focal plane (z > 0, away from the camera); -1: in front (z < 0).
 
@@ -445,18 +446,29 @@ class OpticalSystem:
         d = np.asarray(d_pi, dtype=np.float64)
         if not np.all(np.isfinite(d)) or np.any(d < 0):
             raise ValueError("d_pi must be finite and >= 0 (metres on the sensor)")
+        if d.size == 0:
+            return d.copy()
+        # d_pi is single-valued beyond (in front of) both foci; an astigmatic system's mean
+        # diameter between its x and y foci hardly changes with z, so it cannot give z there
+        foci = self._axis_foci() if self.astigmatic else (0.0, 0.0)
+        z_edge = max(0.0, *foci) if side == 1 else min(0.0, *foci)
+        if self.astigmatic and np.any(d <= self.d_pi(z_edge) * (1 + 1e-9)):
+            raise ValueError(
+                f"d_pi must be > {self.d_pi(z_edge)!r} m on side={side} of this astigmatic system: between "
+                f"its x and y foci (z = {foci[0]!r} and {foci[1]!r} m) the mean PI diameter does not fix z, "
+                f"got min {float(d.min())!r}")
         if side == 1:
             # d_pi grows towards D_a * s / b_f as z -> infinity; bisection on the monotone branch
             d_max = self.aperture_diameter * self.sensor_distance / self._b_focus * (1 - 1e-9)
             if np.any(d >= d_max):
                 raise ValueError(f"d_pi must be < {d_max!r} m beyond focus (side=1), got max {d.max()!r}")
-            lo = np.zeros_like(d)
-            hi = np.full_like(d, self.n_medium * self._b_focus)
+            lo = np.full_like(d, z_edge)
+            hi = np.full_like(d, z_edge + self.n_medium * self._b_focus)
             while np.any(self.d_pi(hi) < d):
-                hi = np.where(self.d_pi(hi) < d, 4 * hi, hi)
+                hi = np.where(self.d_pi(hi) < d, z_edge + 4 * (hi - z_edge), hi)
         else:
             lo = np.full_like(d, -self.focal_depth * (1 - 1e-12))
-            hi = np.zeros_like(d)
+            hi = np.full_like(d, z_edge)
             d_max = self.d_pi(lo[()] if lo.ndim == 0 else lo.min())
             if np.any(d > d_max):
                 raise ValueError(f"d_pi must be <= {float(d_max)!r} m in front of focus (side=-1)")
@@ -471,6 +483,12 @@ class OpticalSystem:
                 break
         out = 0.5 * (lo + hi)
         return float(out) if out.ndim == 0 else out
+
+    def _axis_foci(self):
+        """Depths (m) where the x and the y PI diameters vanish, ``B_tot = 0`` per axis: with
+        ``B_tot = B_1 + s (1 - B_1 / f)``, at ``B_1 = s f / (s - f)``."""
+        s = self.sensor_distance
+        return tuple(self.n_medium * (s * f / (s - f) - self._b_focus) for f in self.focal_lengths)
 
     def dz_per_pixel(self, z):
         """Change of z per pixel of PI diameter at depth z (m per pixel).
@@ -563,6 +581,8 @@ class OpticalSystem:
         >>> float(col), float(row)
         (695.5, 519.5)
         """
+        _check_finite("x", x)
+        _check_finite("y", y)
         return self._pixels(x, y, self.b1(z), shape)
 
     def _pixels(self, x, y, b1, shape=None):
@@ -584,6 +604,8 @@ class OpticalSystem:
         >>> round(float(x), 12), round(float(y), 12)
         (0.001, -0.0002)
         """
+        _check_finite("col", col)
+        _check_finite("row", row)
         c0, r0 = self.axis_pixel(shape)
         scale = self.sensor_sign() * self.sensor_distance / self.pixel_pitch / self.b1(z)
         x = -(np.asarray(col, dtype=np.float64) - c0) / scale
@@ -602,6 +624,11 @@ class OpticalSystem:
             rows.append((f"d_PI at z = {z * 1e3:g} mm", self.d_pi(z) / self.pixel_pitch, "px"))
             rows.append((f"dz per px of d_PI at z = {z * 1e3:g} mm", self.dz_per_pixel(z) * 1e6, "um"))
         return rows
+
+
+def _check_finite(name, value):
+    if not np.all(np.isfinite(value)):
+        raise ValueError(f"{name} must be finite")
 
 
 def _axis_index(axis):

@@ -108,6 +108,40 @@ def test_astigmatic_system():
     assert s.d_pi(3e-3) == pytest.approx(0.5 * (dx + dy))
 
 
+def test_astigmatic_z_from_d_pi_beyond_the_foci_and_refused_between():
+    s = presets.single_lens(focal_length=(0.105, 0.106))
+    # each axis's own PI vanishes at its focus: independent of the foci's closed form
+    for axis, z_f in zip((0, 1), s._axis_foci()):
+        assert s.d_pi_xy(z_f)[axis] < 1e-9 * s.d_pi_xy(z_f)[1 - axis]
+    z_near, z_far = sorted(s._axis_foci())
+    assert z_near < 0 < z_far
+    z = np.r_[z_far + np.linspace(0.2e-3, 8e-3, 9)]
+    assert np.allclose(s.z_from_d_pi(s.d_pi(z)), z, rtol=0, atol=1e-12)
+    assert np.allclose(s.z_from_d_pi(s.d_pi(z_near - z + z_far), side=-1), z_near - z + z_far, rtol=0, atol=1e-12)
+    # between the foci the mean diameter is the same at 1 mm and 2 mm: no z is the answer
+    with pytest.raises(ValueError, match="astigmatic"):
+        s.z_from_d_pi(s.d_pi(1e-3))
+    with pytest.raises(ValueError, match="astigmatic"):
+        s.z_from_d_pi(10 * s.pixel_pitch, side=-1)
+
+
+def test_z_from_d_pi_of_no_diameters_is_empty_on_both_sides():
+    s = presets.bubble_tank()
+    for side in (1, -1):
+        assert s.z_from_d_pi(np.array([]), side=side).shape == (0,)
+
+
+@pytest.mark.parametrize("call", [
+    lambda s: s.to_pixels(np.nan, 0.0, 4e-3),
+    lambda s: s.to_pixels(0.0, np.inf, 4e-3),
+    lambda s: s.from_pixels(np.nan, 10.0, 4e-3),
+    lambda s: s.from_pixels(10.0, [1.0, np.nan], 4e-3),
+])
+def test_pixel_mapping_refuses_non_finite_positions(call):
+    with pytest.raises(ValueError, match="must be finite"):
+        call(presets.bubble_tank())
+
+
 def test_aliasing_limit_consistent():
     s = presets.bubble_tank()
     d = aliasing_limit(s, z=5e-3)
