@@ -1,4 +1,5 @@
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -305,3 +306,11 @@ def test_abs2_rounds_as_real_squared_plus_imag_squared(view):
     v = z[view]
     assert np.array_equal(abs2(v), v.real ** 2 + v.imag ** 2)
     assert abs2(v).shape == v.shape
+
+
+def test_a_particle_seen_past_0_or_pi_is_refused_by_name():
+    # theta_0 + atan(x / (n B_1)) leaves [0, pi] for x > 0 at a backscatter angle of pi
+    system = presets.bubble_tank(scattering_angle=math.pi)
+    with pytest.raises(ValueError, match=r"particle 1 at x = 0\.0001 m.*outside \[0, pi\]"):
+        ipicl.render(system, ipicl.Particles([-1e-4, 1e-4], 0.0, 4e-3, 100e-6), (64, 64), backend="numpy")
+    assert ipicl.render(system, ipicl.Particles(-1e-4, 0.0, 4e-3, 100e-6), (64, 64), backend="numpy").max() > 0
