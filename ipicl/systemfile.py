@@ -9,7 +9,7 @@ Example (``ipicl/data/systems/bubble_tank.toml``)::
     pixel_pitch_m = 6.45e-06
     sensor_shape_px = [1040, 1392]    # rows, cols
     n_medium = 1.333
-    scattering_angle_deg = 99.0
+    scattering_angle_deg = 99.0       # or scattering_angle_rad, where degrees do not round-trip
     relative_index = 0.75018754688672
     polarisation = "perpendicular"
 
@@ -71,12 +71,14 @@ def load_system(path):
     """
     path = Path(str(path))
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ValueError(f"system file {path}: cannot be read ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"system file {path}: not UTF-8 text ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"system file {path}: not valid TOML ({exc})") from None
-    known = set(_KEYS) | {"scattering_angle_deg", "layers", "comment"}
+    known = set(_KEYS) | set(_ANGLE_KEYS) | {"layers", "comment"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"system file {path}: unknown key(s) {unknown}; allowed: {sorted(known)}")
@@ -88,14 +90,26 @@ def load_system(path):
                            "pixel_pitch_m", "sensor_shape_px") if k not in data]
     if missing:
         raise ValueError(f"system file {path}: missing key(s) {missing}")
-    if "scattering_angle_deg" in data:
-        kwargs["scattering_angle"] = math.radians(float(data["scattering_angle_deg"]))
+    angle = [k for k in _ANGLE_KEYS if k in data]
+    if len(angle) > 1:
+        raise ValueError(f"system file {path}: give one of {list(_ANGLE_KEYS)}, not both")
+    for key in angle:
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"system file {path}: {key} must be a number, got {value!r}")
+        kwargs["scattering_angle"] = math.radians(value) if key == "scattering_angle_deg" else float(value)
+    entries = data.get("layers", [])
+    if not isinstance(entries, list):
+        raise ValueError(f"system file {path}: layers must be an array of tables ([[layers]]), got {entries!r}")
     layers = []
-    for i, entry in enumerate(data.get("layers", [])):
+    for i, entry in enumerate(entries):
         if not isinstance(entry, dict) or set(entry) - {"name", "thickness_m", "n"} or "thickness_m" not in entry \
                 or "n" not in entry:
             raise ValueError(f"system file {path}: layers[{i}] needs thickness_m and n (and optionally name)")
-        layers.append(Layer(entry["thickness_m"], entry["n"], entry.get("name", "")))
+        try:
+            layers.append(Layer(entry["thickness_m"], entry["n"], entry.get("name", "")))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"system file {path}: layers[{i}]: {exc}") from None
     kwargs["layers"] = tuple(layers)
     if isinstance(kwargs.get("focal_length"), list):
         kwargs["focal_length"] = tuple(kwargs["focal_length"])
@@ -105,9 +119,29 @@ def load_system(path):
         raise ValueError(f"system file {path}: {exc}") from None
 
 
+#: Keys of the scattering angle: degrees, written wherever they round-trip, else radians.
+_ANGLE_KEYS = ("scattering_angle_deg", "scattering_angle_rad")
+
+
+def _angle_entry(rad):
+    """(key, value) of the scattering angle ``rad`` that :func:`load_system` reads back exactly:
+    degrees where one of the floats nearest ``degrees(rad)`` converts back to ``rad`` (not every
+    float of radians is the image of one of degrees), radians otherwise."""
+    deg = lo = hi = math.degrees(rad)
+    near = [deg]
+    for _ in range(3):
+        lo, hi = math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf)
+        near += [lo, hi]
+    for cand in near:
+        if math.radians(cand) == rad:
+            return "scattering_angle_deg", cand
+    return "scattering_angle_rad", rad
+
+
 def _value(v):
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        # a TOML basic string: backslash, quote and control characters escaped
+        return '"' + "".join(c if c >= " " and c not in '"\\\x7f' else f"\\u{ord(c):04x}" for c in v) + '"'
     if isinstance(v, (tuple, list)):
         return "[" + ", ".join(_value(x) for x in v) + "]"
     if isinstance(v, bool):
@@ -131,11 +165,14 @@ def dumps_system(system, comment=None):
         "pixel_pitch_m": system.pixel_pitch,
         "sensor_shape_px": list(system.sensor_shape),
         "n_medium": system.n_medium,
-        "scattering_angle_deg": math.degrees(system.scattering_angle),
+        "scattering_angle": system.scattering_angle,
         "relative_index": system.relative_index,
         "polarisation": system.polarisation,
     }
-    lines += [f"{k} = {_value(v)}" for k, v in values.items()]
+    for k, v in values.items():
+        if k == "scattering_angle":
+            k, v = _angle_entry(v)
+        lines.append(f"{k} = {_value(v)}")
     for layer in system.layers:
         lines += ["", "[[layers]]", f"name = {_value(layer.name)}", f"thickness_m = {_value(layer.thickness)}",
                   f"n = {_value(layer.n)}"]

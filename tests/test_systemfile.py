@@ -1,5 +1,6 @@
 from importlib import resources
 
+import numpy as np
 import pytest
 
 from ipicl import presets
@@ -16,6 +17,24 @@ def test_round_trip(tmp_path, system):
     assert path.read_text().startswith("# test\n# second line\n")
 
 
+def test_round_trip_is_exact_for_any_angle_and_layer_name(tmp_path):
+    from ipicl.optics import Layer
+
+    path = tmp_path / "s.toml"
+    keys = set()
+    # about one float of radians in ten is no float of degrees' image: those are written in radians
+    for angle in np.random.default_rng(3).uniform(0.0, np.pi, 60):
+        system = presets.bubble_tank(scattering_angle=float(angle))
+        save_system(system, path)
+        assert load_system(path) == system
+        keys |= {line.split(" =")[0] for line in path.read_text().splitlines() if "scattering_angle" in line}
+    assert keys == {"scattering_angle_deg", "scattering_angle_rad"}
+    system = presets.bubble_tank(layers=(Layer(0.004, 1.5, 'line\nbreak "quoted" \\ tab\t del\x7f'),
+                                         Layer(0.1171, 1.0, "air")))
+    save_system(system, path)
+    assert load_system(path) == system
+
+
 def test_shipped_files():
     root = resources.files("ipicl") / "data" / "systems"
     assert load_system(root / "bubble_tank.toml") == presets.bubble_tank()
@@ -30,11 +49,24 @@ def test_shipped_files():
     (dumps_system(presets.bubble_tank()).replace("pixel_pitch_m = 6.45e-06", "pixel_pitch_m = -1.0"), "pixel_pitch"),
     ("this is = = not toml", "not valid TOML"),
     (dumps_system(presets.bubble_tank()) + "\n[[layers]]\nn = 1.5\n", "layers"),
+    (dumps_system(presets.bubble_tank()).replace("= 99.0", '= "abc"'), "scattering_angle_deg must be a number"),
+    (dumps_system(presets.bubble_tank()).replace("= 99.0", "= [1]"), "scattering_angle_deg must be a number"),
+    ("scattering_angle_rad = 1.7\n" + dumps_system(presets.bubble_tank()), "not both"),
+    (dumps_system(presets.bubble_tank()).split("[[layers]]")[0] + "layers = 3\n", "array of tables"),
+    (dumps_system(presets.bubble_tank()).replace("thickness_m = 0.004", "thickness_m = -1.0"), r"layers\[0\]"),
 ])
 def test_bad_files_name_the_problem(tmp_path, text, match):
     path = tmp_path / "bad.toml"
     path.write_text(text)
     with pytest.raises(ValueError, match=match) as err:
+        load_system(path)
+    assert str(path) in str(err.value)
+
+
+def test_a_file_that_is_not_utf8_is_named(tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b"\xff\xfe wavelength_m = 5e-7\n")
+    with pytest.raises(ValueError, match="not UTF-8") as err:
         load_system(path)
     assert str(path) in str(err.value)
 
