@@ -177,3 +177,12 @@ def test_correction_table_rows_do_not_depend_on_the_callers_blas_threads():
             rows.append(table.values.copy())
     assert rows[0].shape == rows[1].shape and rows[0].size > 0
     assert np.array_equal(rows[0], rows[1], equal_nan=True)
+
+
+@pytest.mark.parametrize("d", [1e-15, 1e-9, 1.2e-6])
+def test_spheres_too_small_for_glare_points_are_refused(d):
+    # x = pi d n / lambda below 10: the Debye-over-GO correction grows as 1 / x there
+    with pytest.raises(ValueError, match="geometric optics, from 10"):
+        emitter_table(DROPLET, [d, 50e-6], [1.0, 1.0])
+    with pytest.raises(ValueError, match="geometric optics, from 10"):
+        glare_points(DROPLET, d, 1.0)

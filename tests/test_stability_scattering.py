@@ -21,6 +21,8 @@ LONG = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCh
 m_values = st.one_of(st.floats(0.5, 0.98), st.floats(1.02, 2.0))
 #: size parameters log-uniform in [0.1, 3000] (the default run; 20 000 has its own tests)
 x_values = st.floats(math.log(0.1), math.log(3000.0)).map(math.exp)
+# glare points are geometric optics: from size parameter 10 (glare._X_MIN)
+glare_x_values = st.floats(math.log(10.0), math.log(3000.0)).map(math.exp)
 
 
 def special_angles(m):
@@ -150,7 +152,7 @@ class _System:
 
 
 @FAST
-@given(m=m_values, x=x_values, extra=st.floats(0.0, math.pi),
+@given(m=m_values, x=glare_x_values, extra=st.floats(0.0, math.pi),
        pol=st.sampled_from(["perpendicular", "parallel"]))
 def test_glare_points_finite(m, x, extra, pol):
     system = _System(m, polarisation=pol)

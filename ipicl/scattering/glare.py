@@ -156,7 +156,8 @@ def glare_points(system, d, theta=None, orders=(0, 1, 2)):
         ``relative_index`` (m = n_particle / n_medium), ``scattering_angle`` (radians) and
         ``polarisation`` ("perpendicular" -> S1, "parallel" -> S2).
     d : float
-        Particle diameter in metres, > 0.
+        Particle diameter in metres, with a size parameter ``pi d n_medium / wavelength`` in
+        [10, 20000].
     theta : float, optional
         Scattering angle in radians in [0, pi]; default ``system.scattering_angle``.
     orders : sequence of int
@@ -187,8 +188,7 @@ def glare_points(system, d, theta=None, orders=(0, 1, 2)):
         raise ValueError("theta must be a single angle in radians in [0, pi]")
     orders = _validate.orders(orders)
     x = math.pi * float(d[0]) * n_medium / wavelength
-    if x > _X_MAX:
-        raise ValueError(f"d gives a size parameter pi d n / lambda = {x:.4g}; the model is validated up to {_X_MAX:g}")
+    _check_size(np.array([x]), wavelength, n_medium)
     rays = trace_rays(m, theta, orders)
     go = go_amplitudes(m, x, rays, pol)[:, 0]
     corr = order_corrections(m, x, theta, orders, pol)[:, 0]
@@ -269,6 +269,22 @@ class _CorrectionTable:
 # largest size parameter the Mie/Debye oracles validate (tests/test_scattering_*)
 _X_MAX = 20000.0
 
+# smallest size parameter of the glare-point picture: geometric optics needs a sphere many
+# wavelengths across (below, the Debye-over-GO correction grows as 1 / x and a femtometre
+# sphere would shine like a micrometre one)
+_X_MIN = 10.0
+
+
+def _check_size(x, wavelength, n_medium):
+    """Raise ValueError unless every size parameter ``x`` lies in [_X_MIN, _X_MAX]."""
+    per_x = wavelength / (math.pi * n_medium)
+    if x.max() > _X_MAX:
+        raise ValueError(f"d gives a size parameter pi d n / lambda up to {x.max():.4g}; "
+                         f"the model is validated up to {_X_MAX:g} (d <= {_X_MAX * per_x:.4g} m)")
+    if x.min() < _X_MIN:
+        raise ValueError(f"d gives a size parameter pi d n / lambda down to {x.min():.4g}; glare points are "
+                         f"geometric optics, from {_X_MIN:g} (d >= {_X_MIN * per_x:.4g} m)")
+
 _TABLES = {}
 
 
@@ -297,7 +313,8 @@ def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
     system : object
         Duck-typed optical system, see :func:`glare_points`.
     d : array_like of float, shape (N,)
-        Particle diameters in metres, > 0.
+        Particle diameters in metres, each with a size parameter ``pi d n_medium / wavelength``
+        in [10, 20000].
     theta : float or array_like of float, shape (N,)
         Scattering angle of each particle in radians, in [0, pi].
     orders : sequence of int
@@ -324,8 +341,8 @@ def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
     >>> droplet = SimpleNamespace(wavelength=532e-9, n_medium=1.0, relative_index=1.333,
     ...                           scattering_angle=np.radians(60.0), polarisation="perpendicular")
     >>> w, amp, valid = emitter_table(droplet, [50e-6, 60e-6], np.radians([60.0, 62.0]))
-    >>> w.shape, valid.all()
-    ((2, 2), np.True_)
+    >>> w.shape, bool(valid.all())
+    ((2, 2), True)
     """
     wavelength, n_medium, m, pol = _system_parameters(system)
     d = _validate.diameters(d)
@@ -341,9 +358,7 @@ def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
     x = (math.pi * n_medium / wavelength) * d
     if x.size == 0:
         return np.zeros((0, 0)), np.zeros((0, 0), np.complex128), np.zeros((0, 0), bool)
-    if x.max() > _X_MAX:
-        raise ValueError(f"d gives a size parameter pi d n / lambda up to {x.max():.4g}; "
-                         f"the model is validated up to {_X_MAX:g} (d <= {_X_MAX * wavelength / (math.pi * n_medium):.4g} m)")
+    _check_size(x, wavelength, n_medium)
     if x.size <= 8:
         # an optimiser evaluates the same particle in several functionals: memoise small calls
         out = _emitter_table_memo(m, pol, orders, threshold, x.tobytes(), theta.tobytes())
