@@ -63,7 +63,7 @@ def gaussian_expansion(terms=10):
     Examples
     --------
     >>> A, B = gaussian_expansion(10)
-    >>> round(abs(A.sum()), 4)
+    >>> round(float(abs(A.sum())), 4)
     0.9876
     """
     A, B = _expansion(terms)
@@ -103,7 +103,7 @@ def profile(t, terms=10):
 
     Examples
     --------
-    >>> round(abs(profile(0.5)), 3)
+    >>> round(float(abs(profile(0.5))), 3)
     0.98
     """
     A, B = gaussian_expansion(terms)
