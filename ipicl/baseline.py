@@ -7,15 +7,19 @@ the log-magnitude of the three highest bins) and the diameter follows from paper
 
     f [cycles/m] = (d / 2) dw / (lambda |B_tot(z)|)   =>   d = 2 f lambda |B_tot(z)| / dw
 
-with ``dw`` the largest glare-point separation at the system's scattering angle. Four kernels
-(upper, middle and lower third of the PI, and the full PI) give four frequencies; the spread pairs
-the highest frequency with ``z + dz`` and the lowest with ``z - dz``, ``dz`` the depth change of
-one pixel of PI diameter, as in the paper.
+with ``dw`` the separation (normalised by the radius) of the glare-point pair of the strongest
+fringes, the largest ``|a_i| |a_j|``, at the system's scattering angle: with two glare points the
+only pair, with more (bubbles below about 83 deg, water droplets from about 138 to 165 deg) not
+necessarily the widest one. Four kernels (upper, middle and lower third of the PI, and the full
+PI) give four frequencies; the spread pairs the highest frequency with the depth one pixel of PI
+diameter (``dz``) further from focus and the lowest with the depth ``dz`` nearer, as in the paper.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from .box import Box
 
 __all__ = ["fft_bb", "FFTBBResult", "fringe_frequency"]
 
@@ -27,13 +31,14 @@ class FFTBBResult:
     Attributes
     ----------
     d : float
-        Diameter from the full kernel at the box's z (m).
+        Diameter from the full kernel at the box's z (m), finite.
     spread : float
-        Half-width of the diameter interval spanned by the four kernels and z +- dz (m).
+        Half-width of the diameter interval spanned by the four kernels and z +- dz (m), finite.
     z : float
-        Depth used, from the box's PI diameter (m).
+        Depth used, from the box's PI diameter and the side of focus (m).
     frequencies : tuple of float
-        Fringe frequency of the upper, middle, lower and full kernels (cycles per pixel).
+        Fringe frequency of the upper, middle, lower and full kernels (cycles per pixel); nan for
+        a partial kernel without a fringe peak (the full kernel always has one).
     """
 
     d: float
@@ -58,7 +63,13 @@ def fringe_frequency(signal, pad=10, min_cycles=1.0):
 
     Returns
     -------
-    float, or nan when the signal holds no peak above ``min_cycles``.
+    float, or nan when the signal holds no peak above ``min_cycles`` (shorter than 4 samples,
+    flat or zero).
+
+    Raises
+    ------
+    ValueError
+        If ``signal`` holds NaN or inf, or ``pad`` is not an integer >= 1.
 
     Examples
     --------
@@ -66,10 +77,16 @@ def fringe_frequency(signal, pad=10, min_cycles=1.0):
     >>> round(fringe_frequency(np.cos(2 * np.pi * 0.1234 * np.arange(80))), 3)
     0.123
     """
+    _check_pad(pad)
     sig = np.asarray(signal, dtype=np.float64)
+    if not np.all(np.isfinite(sig)):
+        raise ValueError("signal must be finite (no NaN or inf samples)")
     n = sig.size
     if n < 4:
         return float("nan")
+    # removing the mean leaves round-off of order n eps max|signal| in the spectrum: a flat
+    # signal's highest bin is that noise, not a fringe
+    floor = 1e-12 * n * float(np.abs(sig).max())
     sig = (sig - sig.mean()) * np.hanning(n)
     spec = np.abs(np.fft.rfft(sig, n * pad))
     freqs = np.fft.rfftfreq(n * pad)
@@ -77,7 +94,9 @@ def fringe_frequency(signal, pad=10, min_cycles=1.0):
     if lo >= spec.size - 1:
         return float("nan")
     k = lo + int(np.argmax(spec[lo:]))
-    if k <= 0 or k >= spec.size - 1 or spec[k] <= 0:
+    if spec[k] <= floor:
+        return float("nan")
+    if k <= 0 or k >= spec.size - 1:
         return float(freqs[k])
     y0, y1, y2 = np.log(np.maximum(spec[k - 1:k + 2], 1e-300))
     den = y0 - 2 * y1 + y2
@@ -85,7 +104,32 @@ def fringe_frequency(signal, pad=10, min_cycles=1.0):
     return float((k + np.clip(shift, -0.5, 0.5)) / (n * pad))
 
 
-def fft_bb(image, system, box, pad=10, orders=(0, 1, 2)):
+def _check_pad(pad):
+    if isinstance(pad, bool) or not isinstance(pad, (int, np.integer)) or pad < 1:
+        raise ValueError(f"pad must be an integer >= 1, got {pad!r}")
+
+
+def _beat_separation(system, orders):
+    """Separation |w_i - w_j| (normalised by the radius) of the glare-point pair of largest |a_i| |a_j|.
+
+    A pair's fringes have contrast |a_i| |a_j|, so its beat is the FFT peak; 0 where fewer than
+    two glare points exist.
+    """
+    from .scattering import emitter_table
+
+    # the magnitude ratios are GO's times a Debye correction that varies slowly with x, and the
+    # box gives no diameter: a nominal 100 um picks the same pair as any d from 20 to 300 um at
+    # every angle of both presets (checked in 5 deg steps)
+    w, amp, valid = emitter_table(system, [100e-6], system.scattering_angle, orders)
+    w, mag = w[0, valid[0]], np.abs(amp[0, valid[0]])
+    if w.size < 2:
+        return 0.0
+    i, j = np.triu_indices(w.size, 1)
+    k = int(np.argmax(mag[i] * mag[j]))
+    return float(abs(w[i[k]] - w[j[k]]))
+
+
+def fft_bb(image, system, box, pad=10, orders=(0, 1, 2), side=1):
     """Diameter of one particle from its fringe frequency and the depth given by its box.
 
     Parameters
@@ -96,14 +140,23 @@ def fft_bb(image, system, box, pad=10, orders=(0, 1, 2)):
     box : Box
         Detection: centre and PI diameter in pixels.
     pad : int
-        Zero-padding factor of the FFT (the paper used 10).
+        Zero-padding factor of the FFT, >= 1 (the paper used 10).
     orders : tuple of int
         Scattering orders forming glare points (sets ``dw``).
+    side : {1, -1}
+        Side of focus the particle is on, as in ``system.z_from_d_pi``: 1 beyond the focal plane
+        (z > 0, away from the camera), -1 in front (z < 0). A PI diameter does not tell them apart.
 
     Returns
     -------
     FFTBBResult
-        Unpacks as ``d, spread`` (metres).
+        Unpacks as ``d, spread`` (metres); both finite.
+
+    Raises
+    ------
+    ValueError
+        On a bad argument, when fewer than two glare points exist at the system's scattering angle,
+        or when no fringe peak is found in the box.
 
     Examples
     --------
@@ -118,8 +171,9 @@ def fft_bb(image, system, box, pad=10, orders=(0, 1, 2)):
     >>> abs(d_fft - d) < 3e-6
     True
     """
-    from .scattering.geometric import fringe_separation
-
+    if not isinstance(box, Box):
+        raise ValueError(f"box must be an ipicl.Box, got {type(box).__name__}")
+    _check_pad(pad)
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2 or img.size == 0:
         raise ValueError(f"image must be a non-empty 2-D array, got shape {img.shape}")
@@ -128,10 +182,10 @@ def fft_bb(image, system, box, pad=10, orders=(0, 1, 2)):
     rows, cols = img.shape
     if not (0 <= box.x_px < cols and 0 <= box.y_px < rows):
         raise ValueError(f"box centre ({box.x_px}, {box.y_px}) lies outside the image of shape {img.shape}")
-    dw = float(fringe_separation(system.relative_index, system.scattering_angle, orders))
+    dw = _beat_separation(system, orders)
     if dw <= 0:
         raise ValueError("fewer than two glare points at this scattering angle: no fringes to size from")
-    z = system.z_from_d_pi(box.d_px * system.pixel_pitch)
+    z = system.z_from_d_pi(box.d_px * system.pixel_pitch, side)
     dz = system.dz_per_pixel(z)
     r = 0.5 * box.d_px
     rr, cc = np.mgrid[:rows, :cols]
@@ -156,7 +210,7 @@ def fft_bb(image, system, box, pad=10, orders=(0, 1, 2)):
     valid = [f for f in freqs if np.isfinite(f)]
     if not valid or not np.isfinite(d):
         raise ValueError("no fringe peak found in the box: the PI is too small, too dim or unfringed")
-    z_lo = max(z - dz, 0.05 * z)
-    d_hi = diameter(max(valid), z + dz)
-    d_lo = diameter(min(valid), z_lo)
+    # |B_tot| grows with |z| on either side; the nearer depth stops short of focus
+    d_hi = diameter(max(valid), z + side * dz)
+    d_lo = diameter(min(valid), z - side * min(dz, 0.95 * abs(z)))
     return FFTBBResult(d=d, spread=0.5 * (d_hi - d_lo), z=z, frequencies=tuple(freqs))
