@@ -7,6 +7,8 @@ a double image. This is our reading of the paper; it is heavy noise (standard de
 the brightest pixel), so ``noise_var`` is a parameter everywhere.
 """
 
+import math
+
 import numpy as np
 
 from .scene import Emitters, Particles
@@ -24,7 +26,8 @@ def add_noise(image, rng, mean=0.1, var=0.1, clip=True):
         Non-negative noise-free image.
     rng : numpy.random.Generator
     mean, var : float
-        Mean and variance of the added noise, in units of the image maximum.
+        Mean (finite) and variance (finite, >= 0) of the added noise, in units of the image
+        maximum.
     clip : bool
         Clip to [0, 1] like a camera's (or imnoise's) range.
 
@@ -42,24 +45,58 @@ def add_noise(image, rng, mean=0.1, var=0.1, clip=True):
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2 or not np.all(np.isfinite(img)):
         raise ValueError("image must be a finite 2-D array")
-    if var < 0:
-        raise ValueError(f"var must be >= 0, got {var!r}")
+    mean = _real(mean, "mean")
+    var = _real(var, "var")
+    if not math.isfinite(mean):
+        raise ValueError(f"mean must be finite, got {mean!r}")
+    if not (math.isfinite(var) and var >= 0):
+        raise ValueError(f"var must be finite and >= 0, got {var!r}")
     top = img.max()
     out = img / top if top > 0 else img.copy()
     out = out + rng.normal(mean, np.sqrt(var), out.shape) if var > 0 else out + mean
     return np.clip(out, 0.0, 1.0) if clip else out
 
 
+def _real(value, name):
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+
+
+def _range(value, name, above=None):
+    """``(low, high)`` as floats, finite, low <= high and, where ``above`` is given, low > above."""
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high), got {value!r}") from None
+    lo, hi = _real(lo, name), _real(hi, name)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise ValueError(f"{name} must be finite with low <= high, got {value!r}")
+    if above is not None and lo <= above:
+        raise ValueError(f"{name} must lie above {above!r} m, got {value!r}")
+    return lo, hi
+
+
 def random_particles(rng, n, x_range=(-1e-3, 1e-3), y_range=(-1e-3, 1e-3), z_range=(1e-3, 8e-3),
                      d_range=(20e-6, 300e-6)):
     """Particles drawn uniformly in the given ranges (metres).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    n : int
+        Number of particles.
+    x_range, y_range, z_range, d_range : (float, float)
+        Ranges (low, high) of the position and diameter (m): finite, low <= high, d > 0.
 
     Returns
     -------
     Particles
     """
-    u = lambda r: rng.uniform(r[0], r[1], n)  # noqa: E731
-    return Particles(u(x_range), u(y_range), u(z_range), u(d_range))
+    ranges = [_range(x_range, "x_range"), _range(y_range, "y_range"), _range(z_range, "z_range"),
+              _range(d_range, "d_range", above=0.0)]
+    return Particles(*(rng.uniform(lo, hi, n) for lo, hi in ranges))
 
 
 def pi_masks(system, particles, shape):
@@ -67,7 +104,9 @@ def pi_masks(system, particles, shape):
     col, row = system.to_pixels(particles.x, particles.y, particles.z, shape)
     r = 0.5 * system.d_pi(particles.z) / system.pixel_pitch
     rr, cc = np.mgrid[:shape[0], :shape[1]]
-    return np.array([(rr - y) ** 2 + (cc - x) ** 2 <= rad ** 2 for x, y, rad in zip(col, row, np.atleast_1d(r))])
+    masks = [(rr - y) ** 2 + (cc - x) ** 2 <= rad ** 2 for x, y, rad in zip(col, row, np.atleast_1d(r))]
+    # no particles still gives a stack of frames, (0, M, N_cols)
+    return np.array(masks, dtype=bool).reshape((-1,) + rr.shape)
 
 
 def cumulative_ioa(system, particles, shape):
@@ -120,7 +159,9 @@ def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=
     seed : int
         Seed; the same seed gives the same frame.
     z_range, d_range : (float, float)
-        Depth and diameter ranges (m).
+        Depth and diameter ranges (m): finite, low <= high, z > -``system.focal_depth``, d > 0.
+        Draws whose PI does not fit in ``shape`` are redrawn (z is then uniform over the depths
+        whose PI fits); at least the smallest PI of ``z_range`` must fit.
     noise_var, noise_mean : float
         Noise of :func:`add_noise` (variance 0 for a noise-free, still normalised, frame).
     overlap : bool
@@ -155,20 +196,27 @@ def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=
         raise ValueError(f"density must be in (0, 5), got {density!r}")
     if brightness not in ("physical", "equal"):
         raise ValueError(f"brightness must be 'physical' or 'equal', got {brightness!r}")
-    rng = np.random.default_rng(seed)
+    z_range = _range(z_range, "z_range", above=-system.focal_depth)
+    d_range = _range(d_range, "d_range", above=0.0)
     rows, cols = system._frame_shape(shape)
+    # the PI centre is drawn in [r + 1, size - 2 - r]: the disc needs 2 r + 3 pixels
+    z_near = 0.0 if z_range[0] <= 0 <= z_range[1] else min(z_range, key=abs)
+    if system.d_pi(z_near) / system.pixel_pitch + 3 > min(rows, cols):
+        raise ValueError(f"no PI of z_range {z_range!r} m fits in shape {(rows, cols)!r}: the smallest, "
+                         f"{system.d_pi(z_near) / system.pixel_pitch:.1f} px at z = {z_near!r} m, needs "
+                         f"d_PI + 3 pixels in rows and cols")
+    rng = np.random.default_rng(seed)
     xs, ys, zs, ds, discs = [], [], [], [], []
     area = 0.0
     for _ in range(max_tries):
-        if (n is not None and len(xs) >= n) or (density is not None and area / (rows * cols) >= density):
-            break
         z = rng.uniform(*z_range)
         d = rng.uniform(*d_range)
         r = 0.5 * system.d_pi(z) / system.pixel_pitch
-        if 2 * r + 2 >= min(rows, cols):
+        low, col_high, row_high = r + 1, cols - 1 - r - 1, rows - 1 - r - 1
+        if low > min(col_high, row_high):
             continue
-        col = rng.uniform(r + 1, cols - 1 - r - 1)
-        row = rng.uniform(r + 1, rows - 1 - r - 1)
+        col = rng.uniform(low, col_high)
+        row = rng.uniform(low, row_high)
         if not overlap and any((col - c) ** 2 + (row - q) ** 2 < (r + s) ** 2 for c, q, s in discs):
             continue
         x, y = system.from_pixels(col, row, z, (rows, cols))
@@ -178,6 +226,9 @@ def dense_frame(system, n=None, density=None, shape=(512, 512), seed=0, z_range=
         ds.append(d)
         discs.append((col, row, r))
         area += np.pi * r * r
+        # checked after a placement, so that one on the last try still counts
+        if (n is not None and len(xs) >= n) or (density is not None and area / (rows * cols) >= density):
+            break
     else:
         raise ValueError("could not place the requested particles: lower n or density, or allow overlap")
     truth = Particles(np.array(xs), np.array(ys), np.array(zs), np.array(ds))
