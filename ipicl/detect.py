@@ -422,7 +422,7 @@ def _parabola_offset(fm, f0, fp):
 def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
            threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
            min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE,
-           false_rate=DEFAULT_FALSE_RATE, research=DEFAULT_RESEARCH, roll=0.0):
+           false_rate=DEFAULT_FALSE_RATE, research=DEFAULT_RESEARCH, roll=0.0, glare_partners=None):
     """Find the particle images (PIs) in one camera frame.
 
     Parameters
@@ -457,7 +457,8 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     edge_tolerance : float, optional
         PIs whose disc extends beyond the frame by more than this fraction of their radius
         are dropped (they are incomplete). Default 0.1; use a large value to keep them all.
-        In [0, 2].
+        In [0, 2]. Radii no kept PI can have (above ``m / (2 (1 - edge_tolerance))``, ``m``
+        the frame's smaller side) are not searched.
     false_rate : float or None, optional
         Largest estimated share of false detections, in [0.01, 1]. The estimate is the
         number of circles of equal score with *outward* edges (which noise and clutter make
@@ -480,6 +481,11 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         [-pi/2, pi/2] (a rolled camera); the glare-point pairs (with a system) are sought along
         it. ``"auto"``: along the :func:`fringe_roll` of the PIs found. Default 0: along the
         rows.
+    glare_partners : bool or None, optional
+        Drop the dimmer disc of each pair that one particle's glare points make (as described
+        under ``system``). ``None`` (default): where a system is given. ``True`` without a
+        system: for bubble frames searched with the default radius range, whose large PIs show
+        their two glare discs as two circles.
 
     Returns
     -------
@@ -519,6 +525,17 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
         research = _check_fraction("research", research, 0.1, 1.0)
     if not (isinstance(roll, str) and roll == "auto"):
         roll = _check_angle(roll, "roll")
+    if glare_partners not in (None, True, False):
+        raise ValueError(f"glare_partners must be None, True or False, got {glare_partners!r}")
+    # a disc of radius r centred in the frame reaches r - m / 2 beyond it (m its smaller side):
+    # larger radii than m / (2 (1 - edge_tolerance)) are dropped whatever they score, and each
+    # radius searched costs a correlation of the whole frame
+    m = min(img.shape)
+    largest = m / (2 * (1 - edge_tolerance)) if edge_tolerance < 1 else max(img.shape)
+    if lo > largest:
+        raise ValueError(f"the smallest PI radius searched, {lo:.4g} px, exceeds the largest a kept PI can have "
+                         f"in a frame of shape {img.shape} ({largest:.4g} px with edge_tolerance {edge_tolerance!r})")
+    hi = min(hi, largest)
 
     q = quantisation_step(img)
     span = float(np.ptp(img))
@@ -602,7 +619,7 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
                 return False
             return _step_z(img, b, noise) >= _Z_MIN
         boxes = boxes[:n_first] + [b for b in boxes[n_first:] if passes(b)]
-    if system is not None:
+    if glare_partners if glare_partners is not None else system is not None:
         if roll == "auto":
             roll = fringe_roll(img, boxes) if boxes else 0.0
         boxes = _drop_glare_partners(smooth, boxes, roll)

@@ -220,8 +220,11 @@ def fit_one_frame(task):
         roll = task.get("roll")
         if spec is None:
             det = dict(task["detection"])
-            # with a system, the glare-point pairs are sought along the roll ("auto": measured)
-            boxes = detect(image, system if "z_range_m" in det else None, roll=0.0 if roll is None else roll, **det)
+            # the system sets the radius range only with a depth range; its glare-point pairs
+            # are dropped either way (a bubble's two discs are two circles), sought along the
+            # roll ("auto": measured)
+            boxes = detect(image, system if "z_range_m" in det else None, roll=0.0 if roll is None else roll,
+                           glare_partners=True, **det)
             if not boxes:
                 raise ValueError("no particle image found by the detector (see the detection settings)")
         elif isinstance(spec, (str, Path)):
@@ -584,7 +587,9 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     info = {
         "started": started, "command": command, "versions": _versions(),
         "system_toml": system_toml,
-        "settings": {"fit": settings_record, "box_uncertainty_px": u, "sweeps": int(sweeps),
+        # detected boxes mark the brightest glare point's disc (fit_one_frame's default then)
+        "settings": {"fit": dict(settings_record, box_reference=settings.get("box_reference", "brightest"))
+                     if boxes is None else settings_record, "box_uncertainty_px": u, "sweeps": int(sweeps),
                      "detection": detection, "roll": roll,
                      "boxes": "detected" if boxes is None else (str(boxes) if isinstance(boxes, (str, Path))
                                                                 else "given per frame")},

@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ipicl import Box
+import ipicl
+from ipicl import Box, presets, synth
 from ipicl.detect import boxes_from_csv, boxes_from_labelme, detect, match_circles
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "fj_ipi"
@@ -379,3 +380,27 @@ def test_real_frames_fringe_roll():
     assert 6.0 < angle < 8.0
     turned = derotate(img, np.radians(angle))
     assert abs(np.degrees(fringe_roll(turned))) < 0.5
+
+
+def test_glare_partners_dropped_on_request_without_a_system():
+    # a 250 um bubble at 2.5 mm: its two glare discs, 22 px apart on one row, are two circles;
+    # ipicl fit detects without a system unless given a depth range, and asks for the drop
+    s = presets.bubble_tank()
+    shape = (160, 200)
+    x, y = s.from_pixels(100.0, 80.0, 2.5e-3, shape)
+    img = ipicl.render(s, ipicl.Particles(x, y, 2.5e-3, 250e-6), shape, backend="numpy")
+    img = synth.add_noise(img, np.random.default_rng(0), mean=0.05, var=0.001)
+    both = detect(img)
+    assert len(both) == 2 and abs(both[0].y_px - both[1].y_px) < 2
+    (kept,) = detect(img, glare_partners=True)
+    assert any((kept.x_px, kept.y_px, kept.d_px) == (b.x_px, b.y_px, b.d_px) for b in both)
+    with pytest.raises(ValueError, match="glare_partners"):
+        detect(img, glare_partners="yes")
+
+
+def test_radii_no_kept_pi_can_have_are_not_searched():
+    img = np.random.default_rng(0).random((120, 120))
+    # 6.8 to 350 px from a depth range of 1-50 mm: capped at 120 / 1.8 px, not minutes of FFTs
+    assert detect(img, presets.bubble_tank(), z_range_m=(1e-3, 0.05)) == []
+    with pytest.raises(ValueError, match="exceeds the largest a kept PI can have"):
+        detect(img, min_radius_px=100, max_radius_px=150)

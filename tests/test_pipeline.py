@@ -379,8 +379,14 @@ def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
     assert abs(t["d"] - truth.d[0]) < 1e-6 and abs(t["z"] - truth.z[0]) < 5e-5
     assert abs(t["col"] - c_rec[0]) < 0.5 and abs(t["row"] - r_rec[0]) < 0.5
     # detected on the recorded frame (its boxes, in its pixels, are the table's), then turned
-    rows = run_frames([path], SYSTEM, workers=1, box_uncertainty_px=1.5, roll="auto", **FAST).rows
-    recorded = detect(read_frame(path))
+    # (without a depth range the radius range is the detector's own, and a bubble's weaker
+    # glare-point disc is dropped all the same, paired along the measured roll)
+    rows = run_frames([path], SYSTEM, workers=1, box_uncertainty_px=1.5, roll="auto", out=tmp_path / "det",
+                      pictures=False, **FAST).rows
+    # run.json records the box reference the detected boxes were fitted with
+    assert json.loads((tmp_path / "det" / "run.json").read_text())["settings"]["fit"]["box_reference"] == "brightest"
+    recorded = detect(read_frame(path), roll="auto", glare_partners=True)
+    assert len(recorded) == len(detect(read_frame(path))) - 1
     assert len(rows) == len(recorded)
     for r, b in zip(rows, recorded):
         assert abs(r["box_col"] - b.x_px) < 1e-9 and abs(r["box_row"] - b.y_px) < 1e-9
