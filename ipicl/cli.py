@@ -328,9 +328,11 @@ class _Progress:
 
 
 def _parse_set(items):
-    """--set KEY=VALUE pairs: values as JSON (numbers, true/false, [lists]) else strings."""
+    """--set KEY=VALUE pairs: values as JSON (numbers, true/false, null, [lists]), Python's
+    True/False/None, else strings."""
     import json
 
+    words = {"true": True, "false": False, "none": None}
     out = {}
     for item in items or []:
         key, sep, value = item.partition("=")
@@ -339,7 +341,8 @@ def _parse_set(items):
         try:
             out[key.strip()] = json.loads(value)
         except json.JSONDecodeError:
-            out[key.strip()] = value
+            # a Python spelling of a constant is that constant, not the (truthy) text "False"
+            out[key.strip()] = words.get(value.strip().lower(), value)
     return out
 
 

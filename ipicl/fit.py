@@ -42,11 +42,13 @@ a particle near the frame edge is fitted with what the frame shows of it.
 """
 
 from dataclasses import dataclass, field
+import numbers
 import time
 
 import numpy as np
 
 from . import mismatch
+from .box import Box
 from ._parallel import one_blas_thread
 from .render import render, render_each
 from .scene import Emitters, Particles, illumination_phase
@@ -213,14 +215,31 @@ class FitSettings:
     amplitude_range: tuple = (1e-2, 1e2)
 
     def __post_init__(self):
-        lo, hi = self.d_range
-        if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        if not _real_pair(self.d_range) or not 0 < self.d_range[0] < self.d_range[1]:
             raise ValueError(f"d_range must be (d_min, d_max) with 0 < d_min < d_max (m), got {self.d_range!r}")
+        for name in ("phase_free", "polish", "lattice", "free_amplitude"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name, low in (("grid_steps", 1), ("grid_candidates", 1), ("direct_evals", 1), ("stage1_evals", 1),
+                          ("stage2_evals", 1), ("polish_evals", 1), ("ensemble", 0), ("pad", 1), ("seed", 0)):
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) \
+                    or not np.isfinite(value) or value != int(value) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        if self.terms not in (10, 15) or isinstance(self.terms, (bool, np.bool_)):
+            raise ValueError(f"terms must be 10 or 15 (aperture expansion), got {self.terms!r}")
+        if self.precision not in ("single", "double"):
+            raise ValueError(f"precision must be 'single' or 'double', got {self.precision!r}")
+        if not (self.backend is None or isinstance(self.backend, str) and self.backend in ("numpy", "opencl")):
+            raise ValueError(f"backend must be 'numpy', 'opencl' or None, got {self.backend!r}")
+        if isinstance(self.xtol, (bool, np.bool_)) or not isinstance(self.xtol, numbers.Real) \
+                or not 0 < self.xtol < 1:
+            raise ValueError(f"xtol must be in (0, 1) (relative step of the local searches), got {self.xtol!r}")
         if self.local_algorithm not in LOCAL_ALGORITHMS:
             raise ValueError(f"local_algorithm must be one of {LOCAL_ALGORITHMS}, got {self.local_algorithm!r}")
         if self.observable not in ("intensity", "modulus"):
             raise ValueError(f"observable must be 'intensity' or 'modulus', got {self.observable!r}")
-        lo, hi = self.amplitude_range
+        lo, hi = self.amplitude_range if _real_pair(self.amplitude_range) else (np.nan, np.nan)
         if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= 1 <= hi):
             raise ValueError(f"amplitude_range must be (low, high) with 0 < low <= 1 <= high, got {self.amplitude_range!r}")
         if self.box_reference not in ("particle", "brightest"):
@@ -237,19 +256,25 @@ class FitSettings:
             raise ValueError(f"branches must be an integer in [0, 20], got {self.branches!r}")
         if self.global_search not in ("grid", "direct"):
             raise ValueError(f"global_search must be 'grid' or 'direct', got {self.global_search!r}")
-        for name in ("direct_evals", "stage1_evals", "stage2_evals", "grid_steps", "grid_candidates",
-                     "polish_evals"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.side not in (1, -1) or isinstance(self.side, (bool, np.bool_)):
+            raise ValueError(f"side must be 1 (beyond focus, z > 0) or -1 (in front, z < 0), got {self.side!r}")
         if not isinstance(self.y_scan, (bool, np.bool_)):
             raise ValueError(f"y_scan must be True or False, got {self.y_scan!r}")
         for name in ("wide_box_search", "x_scan", "refit_scans"):
             if not (isinstance(getattr(self, name), bool) or getattr(self, name) == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {getattr(self, name)!r}")
-        if self.ensemble < 0:
-            raise ValueError(f"ensemble must be >= 0, got {self.ensemble!r}")
         if not 0 <= self.polish_scan_um <= 50:
             raise ValueError(f"polish_scan_um must be in [0, 50] um, got {self.polish_scan_um!r}")
+
+
+def _real_pair(value):
+    """Whether ``value`` is a pair of finite real numbers."""
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        return False
+    return all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) and np.isfinite(v)
+               for v in (lo, hi))
 
 
 @dataclass
@@ -1350,7 +1375,12 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     t0 = time.perf_counter()
     st = FitSettings(**settings)
     img = _check_image(image)
-    u = float(box_uncertainty_px)
+    if not isinstance(box, Box):
+        raise ValueError(f"box must be an ipicl.Box (x_px, y_px, d_px), got {type(box).__name__}")
+    try:
+        u = float(box_uncertainty_px)
+    except (TypeError, ValueError):
+        u = np.nan
     if not (np.isfinite(u) and 0 < u < 0.5 * box.d_px + 50):
         raise ValueError(f"box_uncertainty_px must be > 0 and below d_px / 2 + 50, got {box_uncertainty_px!r}")
     prob = _Problem(img, system, box, u, st)

@@ -35,11 +35,13 @@ import concurrent.futures
 import contextlib
 from dataclasses import dataclass, replace
 import functools
+import numbers
 import time
 
 import numpy as np
 
 from . import mismatch
+from .box import Box
 from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
@@ -870,7 +872,7 @@ def _boundary_task(i, others, est, coupling, old, noise_var, restart_sigma):
 def _check_number(name, value, bound, unit):
     """``value`` as a float where it is a finite real number (not a bool, not a string) with
     ``bound`` (``"> 0"`` or ``">= 0"``); else a ValueError naming ``name``, its range and ``unit``."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and np.isfinite(value)
     if not (ok and (value > 0 if bound == "> 0" else value >= 0)):
         raise ValueError(f"{name} must be a finite number {bound} ({unit}), got {value!r}")
     return float(value)
@@ -1022,9 +1024,15 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     t0 = time.perf_counter()
     st = FitSettings(**settings)
     img = _check_image(image)
-    boxes = list(boxes)
+    try:
+        boxes = list(boxes)
+    except TypeError:
+        raise ValueError(f"boxes must be a sequence of ipicl.Box, got {boxes!r}") from None
     if not boxes:
         raise ValueError("boxes must hold at least one Box")
+    if not all(isinstance(b, Box) for b in boxes):
+        raise ValueError("boxes must be ipicl.Box objects (x_px, y_px, d_px), got "
+                         f"{type(next(b for b in boxes if not isinstance(b, Box))).__name__}")
     if int(sweeps) != sweeps or sweeps < 1:
         raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
     if int(joint_max) != joint_max or joint_max < 0:
@@ -1034,8 +1042,12 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     if workers > 1 and st.queue is not None:
         raise ValueError("workers > 1 needs queue=None: an OpenCL queue cannot be sent to other processes "
                          "(each worker opens its own, see PYOPENCL_CTX)")
-    u = float(box_uncertainty_px)
-    margin = u + _RING_MARGIN_PX if margin_px is None else float(margin_px)
+    u = _check_number("box_uncertainty_px", box_uncertainty_px, "> 0", "pixels")
+    wide = [i for i, b in enumerate(boxes) if not u < 0.5 * b.d_px + 50]
+    if wide:
+        raise ValueError(f"box_uncertainty_px must be below d_px / 2 + 50 of every box (pixels), got {u!r}; "
+                         f"box {wide[0]} has d_px {boxes[wide[0]].d_px!r}")
+    margin = u + _RING_MARGIN_PX if margin_px is None else _check_number("margin_px", margin_px, ">= 0", "pixels")
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     workers = min(int(workers), len(clusters))
     if noise_var is not None:

@@ -233,6 +233,14 @@ def test_fit_set_passes_fit_settings_and_rejects_unknown(tmp_path, capsys, tif_f
     assert json.loads((tmp_path / "c" / "run.json").read_text())["settings"]["fit"]["free_amplitude"] is True
     assert main(["fit", *common, "--out", str(tmp_path / "b"), "--set", "gridsteps=30"]) == 1
     assert "gridsteps" in capsys.readouterr().err
+    # Python's spelling of a constant is the constant, not the truthy text "False"
+    assert main(["fit", *common, "--out", str(tmp_path / "d"), "--set", "lattice=False", "--set", "seed=None"]) == 1
+    assert "seed must be an integer" in capsys.readouterr().err
+    assert main(["fit", *common, "--out", str(tmp_path / "e"), "--set", "lattice=False"]) == 0
+    assert json.loads((tmp_path / "e" / "run.json").read_text())["settings"]["fit"]["lattice"] is False
+    for bad in ("xtol=-5", "polish=no", "terms=0"):
+        assert main(["fit", *common, "--out", str(tmp_path / "f"), "--set", bad]) == 1
+        assert bad.split("=")[0] in capsys.readouterr().err
 
 
 def test_fit_roll_option(tmp_path, capsys, tif_frames):

@@ -117,6 +117,12 @@ def test_fit_beats_the_box_and_reports_failures_explicitly():
     (dict(x_scan="yes"), "x_scan"),
     (dict(refit_scans=2), "refit_scans"),
     (dict(y_scan=1), "y_scan"),
+    (dict(polish="no"), "polish"), (dict(phase_free="False"), "phase_free"), (dict(lattice=1), "lattice"),
+    (dict(free_amplitude="yes"), "free_amplitude"), (dict(terms=0), "terms"), (dict(precision="half"), "precision"),
+    (dict(backend="cuda"), "backend"), (dict(grid_steps=1.5), "grid_steps"), (dict(ensemble=1.5), "ensemble"),
+    (dict(seed=-1), "seed"), (dict(xtol=-5.0), "xtol"), (dict(xtol=float("nan")), "xtol"), (dict(xtol=0.0), "xtol"),
+    (dict(d_range=5e-6), "d_range"), (dict(d_range=(2e-5,)), "d_range"), (dict(side=0), "side"),
+    (dict(pad=0), "pad"), (dict(amplitude_range=3.0), "amplitude_range"),
 ])
 def test_bad_inputs(kwargs, match):
     system = presets.bubble_tank()

@@ -190,6 +190,29 @@ def test_bad_restarts(restarts):
         ipicl.fit_frame(img, system, [ipicl.Box(30, 30, 20)], restarts=restarts)
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(box_uncertainty_px=0.0), "box_uncertainty_px must be a finite number > 0"),
+    (dict(box_uncertainty_px=-1.0), "box_uncertainty_px must be a finite number > 0"),
+    (dict(box_uncertainty_px=np.nan), "box_uncertainty_px must be a finite number > 0"),
+    (dict(box_uncertainty_px=1000.0), r"below d_px / 2 \+ 50 of every box"),
+    (dict(margin_px=-100.0), "margin_px must be a finite number >= 0"),
+    (dict(margin_px=np.nan), "margin_px must be a finite number >= 0"),
+    (dict(boxes=None), "boxes must be a sequence of ipicl.Box"),
+    (dict(boxes=[(30, 30, 20)]), "boxes must be ipicl.Box objects"),
+])
+def test_bad_box_arguments(kwargs, match):
+    system = presets.bubble_tank()
+    img = np.random.default_rng(0).random((60, 60))
+    kwargs = dict(kwargs)
+    boxes = kwargs.pop("boxes", [ipicl.Box(30, 30, 20)])
+    with pytest.raises(ValueError, match=match):
+        ipicl.fit_frame(img, system, boxes, **kwargs)
+    if "boxes" not in match:
+        return
+    with pytest.raises(ValueError, match="box must be an ipicl.Box"):
+        ipicl.fit_particle(img, system, (30, 30, 20))
+
+
 @pytest.mark.parametrize("workers", [0, 1.5, True, "2"])
 def test_bad_workers(workers):
     system = presets.bubble_tank()
