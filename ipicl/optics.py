@@ -14,6 +14,7 @@ positive away from the camera, all in metres. The aperture sits at the thin lens
 
 from dataclasses import dataclass, field
 import math
+import numbers
 
 import numpy as np
 
@@ -233,11 +234,13 @@ class OpticalSystem:
         if not 1e-7 <= p <= 1e-4:
             raise ValueError(f"pixel_pitch must be in [0.1, 100] um (metres), got {p!r}")
         object.__setattr__(self, "pixel_pitch", p)
-        shape = tuple(self.sensor_shape)
-        if len(shape) != 2 or any(int(v) != v or v <= 0 for v in shape):
+        shape = _pixel_pair(self.sensor_shape)
+        if shape is None:
             raise ValueError(f"sensor_shape must be two positive integers (rows, cols), got {self.sensor_shape!r}")
         object.__setattr__(self, "sensor_shape", tuple(int(v) for v in shape))
         object.__setattr__(self, "n_medium", _positive("n_medium", self.n_medium))
+        if isinstance(self.layers, (str, bytes)) or not hasattr(self.layers, "__iter__"):
+            raise ValueError(f"layers must be a sequence of Layer objects (medium to lens), got {self.layers!r}")
         layers = tuple(self.layers)
         for layer in layers:
             if not isinstance(layer, Layer):
@@ -251,7 +254,7 @@ class OpticalSystem:
         if abs(m - 1.0) < 1e-6:
             raise ValueError(f"relative_index must differ from 1 (no scattering contrast), got {m!r}")
         object.__setattr__(self, "relative_index", m)
-        if self.polarisation not in ("perpendicular", "parallel"):
+        if not isinstance(self.polarisation, str) or self.polarisation not in ("perpendicular", "parallel"):
             raise ValueError(f"polarisation must be 'perpendicular' or 'parallel', got {self.polarisation!r}")
         b_layers = sum(layer.thickness / layer.n for layer in layers)
         power = 0.5 * (1.0 / f[0] + 1.0 / f[1])
@@ -537,12 +540,10 @@ class OpticalSystem:
         if type(shape) is tuple and len(shape) == 2 and all(type(v) is int and v > 0 for v in shape):
             # the form this returns (the renderer passes it back in): nothing to convert
             return shape
-        if np.ndim(shape) != 1:
+        pair = _pixel_pair(shape)
+        if pair is None:
             raise ValueError(f"shape must be two positive integers (rows, cols), got {shape!r}")
-        shape = tuple(shape)
-        if len(shape) != 2 or any(not np.isreal(v) or int(v) != v or v <= 0 for v in shape):
-            raise ValueError(f"shape must be two positive integers (rows, cols), got {shape!r}")
-        return tuple(int(v) for v in shape)
+        return pair
 
     def axis_pixel(self, shape=None):
         """Pixel coordinates (col, row) of the optical axis in a frame of ``shape`` (its centre)."""
@@ -624,6 +625,22 @@ class OpticalSystem:
             rows.append((f"d_PI at z = {z * 1e3:g} mm", self.d_pi(z) / self.pixel_pitch, "px"))
             rows.append((f"dz per px of d_PI at z = {z * 1e3:g} mm", self.dz_per_pixel(z) * 1e6, "um"))
         return rows
+
+
+def _pixel_pair(value):
+    """``value`` as (int, int) of two positive whole numbers (not bools), or None."""
+    try:
+        pair = tuple(value)
+    except TypeError:
+        return None
+    if len(pair) != 2:
+        return None
+    for v in pair:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (numbers.Real, np.integer, np.floating)):
+            return None
+        if not (math.isfinite(v) and v > 0 and int(v) == v):
+            return None
+    return tuple(int(v) for v in pair)
 
 
 def _check_finite(name, value):

@@ -28,6 +28,7 @@ its edge, so no pixel's value jumps with rounding. Both backends apply the same 
 """
 
 import functools
+import math
 
 import numpy as np
 
@@ -82,7 +83,7 @@ def _region(system, shape, window):
         values = [float(v) for v in window]
     except (TypeError, ValueError):
         raise ValueError(f"window must be (row0, col0, rows, cols) integers, got {window!r}") from None
-    if len(values) != 4 or any(v != int(v) for v in values):
+    if len(values) != 4 or not all(math.isfinite(v) and v == int(v) for v in values):
         raise ValueError(f"window must be (row0, col0, rows, cols) integers, got {window!r}")
     r0, c0, nr, nc = (int(v) for v in values)
     if nr <= 0 or nc <= 0:
@@ -502,7 +503,10 @@ def render(system, scene, shape=None, *, mode="intensity", precision="single", q
     oversample, footprint, margin, shape, region, em = _prepare(
         system, scene, shape, mode, precision, window, oversample, terms, footprint, margin, backend)
     if groups is not None:
-        keep = np.isin(em.group, np.asarray(groups, dtype=np.int64))
+        wanted = np.atleast_1d(np.asarray(groups))
+        if wanted.ndim != 1 or not (np.issubdtype(wanted.dtype, np.integer) or wanted.size == 0):
+            raise ValueError(f"groups must be integers (particle or tracer indices), got {groups!r}")
+        keep = np.isin(em.group, wanted.astype(np.int64))
         em = type(em)(em.x[keep], em.y[keep], em.z[keep], em.amplitude[keep], em.group[keep])
     geo = _Geometry(system, em, shape, region, oversample, terms, footprint, margin)
     if _use_opencl(backend):
@@ -591,7 +595,9 @@ def render_each(system, scene, shape=None, *, mode="intensity", window=None, ove
     if _use_opencl(backend):
         kw = dict(mode=mode, precision=precision, queue=queue, window=window, oversample=oversample,
                   terms=terms, footprint=footprint, margin=margin, backend="opencl", fast_math=fast_math)
-        return np.array([render(system, em, shape, groups=[g], **kw) for g in range(n_groups)])
+        # (0, rows, cols) for a scene without groups, as on the numpy path
+        return np.array([render(system, em, shape, groups=[g], **kw) for g in range(n_groups)]).reshape(
+            (n_groups, region[2], region[3]))
     geo = _Geometry(system, em, shape, region, oversample, terms, footprint, margin)
     with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below
         img = _render_numpy(geo, mode, em.group[geo.index], n_groups)

@@ -125,6 +125,8 @@ SYSTEM_CASES = [
     ("relative_index", -1.0), ("polarisation", "circular"), ("n_medium", -1.0),
     ("aperture_diameter", 1.0), ("aperture_diameter", 0.0), ("sensor_distance", 0.05),
     ("focal_length", 0.0), ("focal_length", (0.1, 0.1, 0.1)), ("layers", (1,)),
+    ("sensor_shape", (None, 3)), ("sensor_shape", 5), ("sensor_shape", (True, 5)), ("sensor_shape", (np.inf, 5)),
+    ("layers", None), ("layers", "glass"), ("polarisation", np.array(["parallel"])),
 ]
 
 
@@ -138,6 +140,7 @@ RENDER_CASES = [
     ("footprint", np.nan), ("footprint", 5.0), ("margin", np.nan), ("margin", -1.0),
     ("oversample", 0), ("oversample", 2.5), ("oversample", "2"), ("terms", 7), ("mode", "x"),
     ("precision", "half"), ("window", (0, 0, 4)), ("window", (0, 0, 0, 4)),
+    ("window", (np.nan, 0, 4, 4)), ("window", (np.inf, 0, 4, 4)), ("groups", [0.5]), ("groups", ["a"]),
 ]
 
 
@@ -153,9 +156,10 @@ def test_render_argument_type_errors(name, value):
         ipicl.render(SYSTEM, TRACER, (16, 16), backend="numpy", **{name: value})
 
 
-def test_render_scalar_shape():
+@pytest.mark.parametrize("shape", [16, (np.inf, 16), (True, True), (16, np.nan)])
+def test_render_bad_shape(shape):
     with pytest.raises(ValueError, match="shape"):
-        ipicl.render(SYSTEM, TRACER, 16, backend="numpy")
+        ipicl.render(SYSTEM, TRACER, shape, backend="numpy")
 
 
 @pytest.mark.parametrize("window", [(0.5, 0, 4, 4), (100, 100, 4, 4), (-20, 0, 4, 4)])
