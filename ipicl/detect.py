@@ -40,6 +40,7 @@ boundary across which the intensity drops from inside to outside.
 """
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
@@ -932,6 +933,9 @@ def _accept(vol, radii, peaks, min_dist, threshold, false_rate, edge_tolerance, 
 
 
 def _box_from_values(path, line, x, y, d):
+    for name, v in (("x_px", x), ("y_px", y), ("d_px", d)):
+        if v is None:
+            raise ValueError(f"{path}: line {line}: no {name} value (a short row)")
     try:
         return Box(float(x), float(y), float(d))
     except (TypeError, ValueError) as exc:
@@ -968,7 +972,12 @@ def boxes_from_csv(path):
     [Box(x_px=10.5, y_px=20.0, d_px=60.0, score=1.0)]
     """
     path = Path(path)
-    with path.open(newline="") as fh:
+    try:
+        # utf-8-sig: spreadsheets write a byte-order mark before the header
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc})") from None
+    with io.StringIO(text, newline="") as fh:
         reader = csv.DictReader(fh)
         fields = [f.strip() for f in (reader.fieldnames or [])]
         if not fields:

@@ -37,7 +37,8 @@ def aliasing_sweep(system, z_values=None, d_values=None, d_fixed=100e-6, z_fixed
     system : OpticalSystem
     z_values : array_like, optional
         Depths (m) swept at ``d_fixed``; default 14 depths from where ``d_fixed`` is deep in
-        aliasing (a third of its aliasing-free depth) to 8 mm.
+        aliasing (a third of its aliasing-free depth) to 8 mm. Each, and ``z_fixed``, must give
+        a PI of 4 px up to the sensor's larger side.
     d_values : array_like, optional
         Diameters (m) swept at ``z_fixed``; default 15 values over 20-300 um.
     d_fixed, z_fixed : float
@@ -64,6 +65,17 @@ def aliasing_sweep(system, z_values=None, d_values=None, d_fixed=100e-6, z_fixed
         z_values = np.linspace(max(z0 / 3, 0.3e-3), 8e-3, 14)
     if d_values is None:
         d_values = np.linspace(20e-6, 300e-6, 15)
+    # each point renders a frame 1.5 PI diameters wide and fits in it: PIs from a few pixels
+    # to the sensor's size
+    z_all = np.concatenate([np.ravel(np.asarray(z_values, float)), [float(z_fixed)]])
+    d_px = system.d_pi(z_all) / system.pixel_pitch
+    bad = ~((d_px >= 4) & (d_px <= max(system.sensor_shape)))
+    if bad.any():
+        raise ValueError(f"z_values and z_fixed must give PIs of 4 to {max(system.sensor_shape)} px (the sensor), "
+                         f"got z = {float(z_all[bad][0])!r} m: {float(d_px[bad][0]):.4g} px")
+    d_all = np.concatenate([np.ravel(np.asarray(d_values, float)), [float(d_fixed)]])
+    if not np.all(np.isfinite(d_all) & (d_all > 0)):
+        raise ValueError("d_values and d_fixed must be finite diameters > 0 (m)")
     rows = []
     for sweep, pairs in (("z", [(z, d_fixed) for z in z_values]), ("d", [(z_fixed, d) for d in d_values])):
         for z, d in pairs:

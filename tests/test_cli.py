@@ -37,6 +37,15 @@ def test_every_subcommand_has_help_with_examples(capsys):
     assert out.count("examples:") >= 6 and "ipicl fit" in out and "--scheduler" in out
 
 
+def test_python_dash_m_runs_the_command_line():
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "ipicl", "system", "--help"], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0 and "ipicl system" in run.stdout
+
+
 def test_no_subcommand_prints_help(capsys):
     with pytest.raises(SystemExit):
         main([])

@@ -279,6 +279,10 @@ def test_csv_round_trip(tmp_path):
     q = tmp_path / "r.csv"
     q.write_text("x_px, y_px, radius_px, note\n10.5,20.25,30.5,a\n")
     assert boxes_from_csv(q) == [Box(10.5, 20.25, 61.0)]
+    # a spreadsheet's byte-order mark before the header
+    b = tmp_path / "bom.csv"
+    b.write_bytes("x_px,y_px,d_px\r\n10.5,20.25,61\r\n".encode("utf-8-sig"))
+    assert boxes_from_csv(b) == [Box(10.5, 20.25, 61.0)]
 
 
 @pytest.mark.parametrize("text, message", [
@@ -286,10 +290,12 @@ def test_csv_round_trip(tmp_path):
     ("x_px,y_px\n1,2\n", "d_px"),
     ("x_px,y_px,d_px\n1,2,abc\n", "line 2"),
     ("x_px,y_px,radius_px\n1,2,-3\n", "line 2"),
+    ("x_px,y_px,d_px\n1,2,3\n4,5\n", "line 3: no d_px value"),
+    (b"x_px,y_px,d_px\n1,2,3\n\xff\n", "not UTF-8"),
 ])
 def test_csv_malformed(tmp_path, text, message):
     p = tmp_path / "bad.csv"
-    p.write_text(text)
+    p.write_bytes(text) if isinstance(text, bytes) else p.write_text(text)
     with pytest.raises(ValueError, match=message):
         boxes_from_csv(p)
 

@@ -83,3 +83,13 @@ def test_aliasing_sweep_shows_fft_failing_where_the_model_does_not():
     assert row["aliased"]
     assert abs(row["err_fft"]) > 10e-6
     assert abs(row["err_invp"]) < 1e-6
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(z_values=[0.5]), "z_values and z_fixed must give PIs"),  # 2662 px: a frame of 4000 px per point
+    (dict(z_values=[0.0]), "z_values and z_fixed must give PIs"),  # in focus: no PI
+    (dict(z_values=[], d_values=[-1e-6]), "d_values and d_fixed must be finite"),
+])
+def test_aliasing_sweep_refuses_points_it_cannot_render(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        aliasing_sweep(presets.bubble_tank(), **kwargs)
