@@ -239,14 +239,16 @@ class _Joint:
         return render_each(self.system, Particles._built(np.asarray(rows, float)), self.shape, mode="field",
                            **self._kw)
 
-    def image(self, v, fields=None):
+    def image(self, v, fields=None, beta=None):
         """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4)); ``fields``:
-        their :meth:`field`, where already rendered."""
+        their :meth:`field`, where already rendered; ``beta``: couplings (N,) in place of
+        :attr:`beta`."""
         rows = np.reshape(v, (-1, 4))
+        beta = self.beta if beta is None else beta
         f = 0 if self.fixed is None else self.fixed
         for k, (x, y, z, d) in enumerate(rows):
             fk = self.field(rows[k]) if fields is None else fields[k]
-            f = f + fk * (self.beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
+            f = f + fk * (beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
         sim = abs2(f)
         return np.sqrt(sim) if self.st.observable == "modulus" else sim
 
@@ -425,24 +427,44 @@ def _joint_branches(joint, start, beta, hops=3, rounds=2):
     return p, beta, f
 
 
+#: Central-difference step of a coupling's phase (rad) and log-amplitude in :func:`_joint_spread`:
+#: the image is smooth in both on the scale of 1.
+_NUISANCE_STEP = 1e-3
+
+
 def _joint_spread(joint, est):
     """Standard deviations (N, 4) of the cluster's (x, y, z, d) from the joint Gauss-Newton curvature.
 
     As for one particle (``fit._fisher_covariance``), but over all 4N parameters of the cluster's
     window with one gain and offset: a particle's marginal variance then includes its
-    correlation with its neighbours' parameters, which the one-at-a-time fit holds fixed.
+    correlation with its neighbours' parameters, which the one-at-a-time fit holds fixed. The
+    couplings' phases (and amplitudes, where ``free_amplitude``) are parameters too, as in the
+    fits, which refit them at every evaluation: held, they would credit the cross-interference
+    fringes between overlapping PIs, which move with x and z, with position information that a
+    free phase takes back. Only relative phases are seen without a held field: the first
+    particle's phase is held then.
     """
     n = est.shape[0]
     steps = _difference_steps(joint.lower, joint.upper, [_fringe_period(joint.system, d) for d in est[:, 3]])
     base = [joint.field(row) for row in est]
+    beta = np.asarray(joint.beta, complex)
+    phases = list(range(0 if joint.fixed is not None else 1, n))
+    amps = list(range(n)) if joint.st.free_amplitude else []
+    log_amp, psi = np.log(np.abs(beta)), np.angle(beta)
 
     def image(q):
-        # a difference moves one particle: the others' fields are the ones at est
-        rows = np.reshape(q, (-1, 4))
-        return joint.image(rows, [b if np.array_equal(r, e) else joint.field(r) for r, e, b in zip(rows, est, base)])
+        # a difference moves one particle or one coupling: the others' fields are the ones at est
+        rows = np.reshape(q[:4 * n], (-1, 4))
+        a, ph = log_amp.copy(), psi.copy()
+        ph[phases] = q[4 * n:4 * n + len(phases)]
+        a[amps] = q[4 * n + len(phases):]
+        fields = [b if np.array_equal(r, e) else joint.field(r) for r, e, b in zip(rows, est, base)]
+        return joint.image(rows, fields, beta=np.exp(a + 1j * ph))
 
-    cov = _gauss_newton_covariance(image, est.ravel(), steps.ravel(), joint.obs, joint.residual(est.ravel()))
-    return np.sqrt(np.abs(np.diag(cov))).reshape(n, 4)
+    q = np.r_[est.ravel(), psi[phases], log_amp[amps]]
+    dq = np.r_[steps.ravel(), np.full(len(phases) + len(amps), _NUISANCE_STEP)]
+    cov = _gauss_newton_covariance(image, q, dq, joint.obs, joint.residual(est.ravel()))
+    return np.sqrt(np.abs(np.diag(cov)))[:4 * n].reshape(n, 4)
 
 
 def _problem_among(img, system, boxes, i, others, est, coupling, st, u):

@@ -416,6 +416,51 @@ def mismatch_of(joint, est, beta):
     return joint.residual(np.asarray(est).ravel())
 
 
+def test_joint_spread_counts_the_coupling_phases_as_free():
+    """Free nuisance parameters can only widen the others' marginal spread; the pair's x, whose
+    cross-interference fringes move with it, widens most."""
+    from ipicl.fit import _fringe_period, _gauss_newton_covariance
+    from ipicl.frame import _difference_steps, _Joint, _joint_spread
+
+    system, shape, truth, img0, boxes = _overlapping_pair()
+    t = np.c_[truth.x, truth.y, truth.z, truth.d]
+    img = img0 + np.random.default_rng(0).normal(0.0, 0.03 * img0.max(), shape)
+    beta = np.exp(1j * piston_phase(system, truth.x, truth.z))
+    joint = _Joint(img, system, boxes, [0, 1], {0: beta[0], 1: beta[1]}, FitSettings(), 1.0)
+    steps = _difference_steps(joint.lower, joint.upper, [_fringe_period(system, d) for d in t[:, 3]])
+    held = np.sqrt(np.diag(_gauss_newton_covariance(joint.image, t.ravel(), steps.ravel(), joint.obs,
+                                                    joint.residual(t.ravel())))).reshape(2, 4)
+    free = _joint_spread(joint, t)
+    assert np.all(free >= held * (1 - 1e-6))
+    assert np.all(free[:, 0] > 1.5 * held[:, 0])
+
+
+@pytest.mark.slow
+def test_joint_spread_matches_the_scatter_of_joint_fits_over_noise_draws():
+    """Ground truth for the joint uncertainty: the spread of x, y and d over 16 noise draws of an
+    overlapping pair, each fitted jointly (phases free, as in the frame fits) from the truth.
+    With the coupling phases held in the curvature, x and d came out about half the scatter
+    (0.39-0.56 of it)."""
+    from ipicl.frame import _Joint, _joint_lm, _joint_spread
+
+    system, shape, truth, img0, boxes = _overlapping_pair()
+    t = np.c_[truth.x, truth.y, truth.z, truth.d]
+    beta = np.exp(1j * piston_phase(system, truth.x, truth.z))
+    st = FitSettings()
+    errors, spreads = [], []
+    for seed in range(16):
+        img = img0 + np.random.default_rng(seed).normal(0.0, 0.03 * img0.max(), shape)
+        joint = _Joint(img, system, boxes, [0, 1], {0: beta[0], 1: beta[1]}, st, 1.0)
+        est, beta_fit, _ = _joint_lm(joint, t, beta, iterations=30)
+        errors.append(est - t)
+        if seed < 3:
+            joint.beta = list(beta_fit)
+            spreads.append(_joint_spread(joint, est))
+    ratio = np.mean(spreads, axis=0) / np.sqrt(np.mean(np.square(errors), axis=0))
+    # 16 draws give the scatter within about 20 % (one sigma)
+    assert np.all((ratio[:, [0, 1, 3]] > 0.7) & (ratio[:, [0, 1, 3]] < 1.45)), ratio
+
+
 def test_joint_branch_hops_find_the_fringe_branch():
     from ipicl.fit import _fringe_period
     from ipicl.frame import _Joint, _joint_branches, _valley_z
