@@ -418,7 +418,7 @@ def mismatch_of(joint, est, beta):
 
 def test_joint_spread_counts_the_coupling_phases_as_free():
     """Free nuisance parameters can only widen the others' marginal spread; the pair's x, whose
-    cross-interference fringes move with it, widens most."""
+    cross-interference fringes move with it, widens most; free amplitudes widen it further."""
     from ipicl.fit import _fringe_period, _gauss_newton_covariance
     from ipicl.frame import _difference_steps, _Joint, _joint_spread
 
@@ -433,6 +433,9 @@ def test_joint_spread_counts_the_coupling_phases_as_free():
     free = _joint_spread(joint, t)
     assert np.all(free >= held * (1 - 1e-6))
     assert np.all(free[:, 0] > 1.5 * held[:, 0])
+    # fitted brightnesses are two more nuisance parameters
+    joint.st = FitSettings(free_amplitude=True)
+    assert np.all(_joint_spread(joint, t) >= free * (1 - 1e-6))
 
 
 @pytest.mark.slow
