@@ -1570,6 +1570,15 @@ def significance(f_without, f_with, n_pixels):
     return float(np.sqrt(gain / float(f_with) * max(int(n_pixels) - 6, 1)))
 
 
+def _within_bounds(unc, lower, upper):
+    """``unc`` (dict of x, y, z, d standard deviations, m) at most the standard deviation of a
+    uniform spread over the search interval [lower, upper] (4,), which bounds the estimate: a
+    curvature that barely constrains a parameter (d of a PI without fringes: 0.36 m, x with it)
+    does not spread it beyond the interval; and that, where no estimate was made (nan)."""
+    cap = (np.asarray(upper, float) - np.asarray(lower, float)) / np.sqrt(12.0)
+    return dict(unc, **{k: float(np.fmin(unc.get(k, np.nan), c)) for k, c in zip("xyzd", cap)})
+
+
 def _finish(prob, st, t0, initial, final, unc):
     try:
         p_pos = prob.p_pos(final)
@@ -1598,6 +1607,7 @@ def _finish(prob, st, t0, initial, final, unc):
             message += f"; SSIM of the fitted image {-p_coh:.2f} < 0.05"
     elif poor:
         status, message = "poor_fit", f"SSIM of the fitted image {-p_coh:.2f} < 0.05"
+    unc = _within_bounds(unc, prob.lower, prob.upper)
     return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
                        dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia, residual=p_res,
                             significance=sig), prob.evals,

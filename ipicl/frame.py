@@ -45,7 +45,7 @@ from .box import Box
 from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
-                  _solve, _gauss_newton_covariance, piston_phase, snippet_window)
+                  _gauss_newton_covariance, _solve, _within_bounds, piston_phase, snippet_window)
 from .render import abs2, footprints, render, render_each
 from .scene import Emitters, Particles
 
@@ -701,10 +701,10 @@ def _joint_uncertainty(joint, live, est, fits, coupling):
         spread = _joint_spread(joint, np.array([est[i] for i in live], dtype=float))
     except np.linalg.LinAlgError:
         return
-    for i, row in zip(live, spread):
+    for k, (i, row) in enumerate(zip(live, spread)):
         # the larger of the two: the one-at-a-time estimate carries the fringe-branch spread
-        fits[i].uncertainty = {k: float(np.fmax(fits[i].uncertainty.get(k, np.nan), v))
-                               for k, v in zip("xyzd", row)}
+        fits[i].uncertainty = _within_bounds({q: float(np.fmax(fits[i].uncertainty.get(q, np.nan), v))
+                                              for q, v in zip("xyzd", row)}, joint.lower[k], joint.upper[k])
 
 
 def _restart_settings(st):

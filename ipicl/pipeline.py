@@ -64,7 +64,7 @@ COLUMNS = (
     ("mismatch_total", float, "P_pos + P_dia"),
     ("mismatch_residual", float, "1 - R^2 of the fitted image with interference on the snippet"),
     ("significance", float, "noise sigma by which the particle stands out of its snippet (< 5: low_signal)"),
-    ("u_x", float, "uncertainty of x (m; nan with --no-polish and --ensemble 0)"),
+    ("u_x", float, "uncertainty of x (m), at most (upper - lower) / sqrt(12) of its search interval"),
     ("u_y", float, "uncertainty of y (m)"),
     ("u_z", float, "uncertainty of z (m)"),
     ("u_d", float, "uncertainty of d (m)"),

@@ -6,7 +6,7 @@ import pytest
 import ipicl
 import ipicl.scattering
 from ipicl import presets, synth
-from ipicl.fit import fit_particle
+from ipicl.fit import FitSettings, _Problem, fit_particle
 from ipicl.plots import pi_circles
 
 
@@ -406,3 +406,23 @@ def test_branch_walk_goes_on_while_each_branch_is_the_best(monkeypatch):
     # "auto" keeps a +-1 px box's walk short
     auto, _, _ = fit_mod._polish_residual(prob, fit_mod.FitSettings(lattice=False), start)
     assert np.array_equal(auto, stopped)
+
+
+def test_uncertainty_never_spreads_beyond_the_search_interval():
+    # a droplet at 90 deg has one glare point: no fringes, d unconstrained (its curvature gave
+    # u_d = 0.36 m for d in 20-300 um, and u_x 0.13 m with it)
+    system = presets.single_lens()
+    shape = (200, 200)
+    x, y = system.from_pixels(100.0, 100.0, 4e-3, shape)
+    img = observed(system, ipicl.Particles(x, y, 4e-3, 150e-6), shape, 0.02, np.random.default_rng(2))
+    box = ipicl.Box(100.0, 100.0, system.d_pi(4e-3) / system.pixel_pitch)
+    fit = fit_particle(img, system, box)
+    assert fit.status == "no_fringes"
+    assert fit.uncertainty["d"] == pytest.approx((300e-6 - 20e-6) / np.sqrt(12), rel=1e-12)
+    prob = _Problem(img, system, box, 1.0, FitSettings())
+    cap = (prob.upper - prob.lower) / np.sqrt(12)
+    assert all(0 < fit.uncertainty[k] <= c * (1 + 1e-12) for k, c in zip("xyzd", cap))
+    # nothing estimates an uncertainty without the polish and the ensemble: the interval's spread, not nan
+    quick = fit_particle(img, system, box, polish=False, ensemble=0)
+    assert all(np.isfinite(v) and v > 0 for v in quick.uncertainty.values())
+    assert quick.uncertainty["d"] == pytest.approx((300e-6 - 20e-6) / np.sqrt(12), rel=1e-12)
