@@ -374,9 +374,12 @@ def cmd_fit(args):
             roll = "auto"
         else:
             try:
-                roll = math.radians(float(args.roll))
+                degrees = float(args.roll)
             except ValueError:
                 raise ValueError(f"--roll must be an angle in degrees or 'auto', got {args.roll!r}") from None
+            if not -90.0 <= degrees <= 90.0:
+                raise ValueError(f"--roll must be in [-90, 90] degrees or 'auto', got {args.roll!r}")
+            roll = math.radians(degrees)
     bar = _Progress(0)
 
     def show_progress(done, total, rec):

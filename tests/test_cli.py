@@ -258,6 +258,9 @@ def test_fit_roll_option(tmp_path, capsys, tif_frames):
     assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", boxes, "--roll", "sideways",
                  "--out", str(tmp_path / "bad")]) == 1
     assert "--roll" in capsys.readouterr().err
+    assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", boxes, "--roll", "200",
+                 "--out", str(tmp_path / "bad")]) == 1
+    assert "[-90, 90] degrees" in capsys.readouterr().err
     out = tmp_path / "out"
     assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", boxes, "--roll", "3",
                  "--out", str(out), "--workers", "1", "--no-pictures", *FAST]) == 0
