@@ -1178,7 +1178,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                 x, y = system.from_pixels(b.x_px, b.y_px, z, img.shape)
                 xyzd[i] = (float(x), float(y), z, float(np.mean(st.d_range)))
             except ValueError:
-                xyzd[i] = (0.0, 0.0, 0.0, float(np.mean(st.d_range)))
+                # no depth gives that PI diameter: the focal plane's, so that the particle still
+                # maps back onto its box's centre
+                x, y = system.from_pixels(b.x_px, b.y_px, 0.0, img.shape)
+                xyzd[i] = (float(x), float(y), 0.0, float(np.mean(st.d_range)))
             f.status = "failed"
     unc = {k: np.array([f.uncertainty.get(k, np.nan) for f in fits]) for k in "xyzd"}
     parts = Particles(xyzd[:, 0], xyzd[:, 1], xyzd[:, 2], xyzd[:, 3])

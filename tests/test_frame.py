@@ -266,6 +266,13 @@ def test_failed_particle_is_reported_not_dropped():
     assert len(res.particles) == 2
     assert res.status[1] == "failed"
     assert np.all(np.isfinite(res.particles.x))
+    # a PI larger than any depth gives (the limit is 4139 px here): still mapped onto its box
+    boxes = [ipicl.Box(60.0, 60.0, 30.0), ipicl.Box(20.0, 30.0, 5000.0)]
+    res = ipicl.fit_frame(img, system, boxes, polish=False, ensemble=0, sweeps=1)
+    assert res.status[1] == "failed"
+    p = res.particles
+    col, row = system.to_pixels(p.x[1], p.y[1], p.z[1], shape)
+    assert (float(col), float(row)) == pytest.approx((20.0, 30.0), abs=1e-9)
 
 
 def test_dense_frame_reproducible_and_density():
