@@ -1377,14 +1377,30 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     img = _check_image(image)
     if not isinstance(box, Box):
         raise ValueError(f"box must be an ipicl.Box (x_px, y_px, d_px), got {type(box).__name__}")
-    try:
-        u = float(box_uncertainty_px)
-    except (TypeError, ValueError):
-        u = np.nan
-    if not (np.isfinite(u) and 0 < u < 0.5 * box.d_px + 50):
-        raise ValueError(f"box_uncertainty_px must be > 0 and below d_px / 2 + 50, got {box_uncertainty_px!r}")
+    u = _box_uncertainty(box_uncertainty_px, [box])
     prob = _Problem(img, system, box, u, st)
     return _solve(prob, st, t0)
+
+
+def _check_number(name, value, bound, unit):
+    """``value`` as a float where it is a finite real number (not a bool, not a string) with
+    ``bound`` (``"> 0"`` or ``">= 0"``); else a ValueError naming ``name``, its range and ``unit``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and np.isfinite(value)
+    if not (ok and (value > 0 if bound == "> 0" else value >= 0)):
+        raise ValueError(f"{name} must be a finite number {bound} ({unit}), got {value!r}")
+    return float(value)
+
+
+def _box_uncertainty(value, boxes):
+    """``value`` as a float where it is a valid box uncertainty (pixels) for every box of ``boxes``
+    (``ipicl.Box``): a finite real number > 0, below ``d_px / 2 + 50`` of each; else a ValueError
+    naming it."""
+    value = _check_number("box_uncertainty_px", value, "> 0", "pixels")
+    wide = [i for i, b in enumerate(boxes) if not value < 0.5 * b.d_px + 50]
+    if wide:
+        raise ValueError(f"box_uncertainty_px must be below d_px / 2 + 50 of every box (pixels), got {value!r}; "
+                         f"box {wide[0]} has d_px {boxes[wide[0]].d_px!r}")
+    return value
 
 
 def _solve(prob, st, t0, start=None, refine_only=False, rescreen=False):

@@ -35,7 +35,6 @@ import concurrent.futures
 import contextlib
 from dataclasses import dataclass, replace
 import functools
-import numbers
 import time
 
 import numpy as np
@@ -45,7 +44,8 @@ from .box import Box
 from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
-                  _gauss_newton_covariance, _solve, _within_bounds, piston_phase, snippet_window)
+                  _box_uncertainty, _check_number, _gauss_newton_covariance, _solve, _within_bounds,
+                  piston_phase, snippet_window)
 from .render import abs2, footprints, render, render_each
 from .scene import Emitters, Particles
 
@@ -891,15 +891,6 @@ def _boundary_task(i, others, est, coupling, old, noise_var, restart_sigma):
                            restart_sigma)
 
 
-def _check_number(name, value, bound, unit):
-    """``value`` as a float where it is a finite real number (not a bool, not a string) with
-    ``bound`` (``"> 0"`` or ``">= 0"``); else a ValueError naming ``name``, its range and ``unit``."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and np.isfinite(value)
-    if not (ok and (value > 0 if bound == "> 0" else value >= 0)):
-        raise ValueError(f"{name} must be a finite number {bound} ({unit}), got {value!r}")
-    return float(value)
-
-
 def _run_here(fn, *args):
     """``fn(*args)`` run in this process, as a done future: the one-process path of the schedule."""
     job = concurrent.futures.Future()
@@ -1055,6 +1046,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     if not all(isinstance(b, Box) for b in boxes):
         raise ValueError("boxes must be ipicl.Box objects (x_px, y_px, d_px), got "
                          f"{type(next(b for b in boxes if not isinstance(b, Box))).__name__}")
+    u = _box_uncertainty(box_uncertainty_px, boxes)
     if int(sweeps) != sweeps or sweeps < 1:
         raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
     if int(joint_max) != joint_max or joint_max < 0:
@@ -1064,11 +1056,6 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     if workers > 1 and st.queue is not None:
         raise ValueError("workers > 1 needs queue=None: an OpenCL queue cannot be sent to other processes "
                          "(each worker opens its own, see PYOPENCL_CTX)")
-    u = _check_number("box_uncertainty_px", box_uncertainty_px, "> 0", "pixels")
-    wide = [i for i, b in enumerate(boxes) if not u < 0.5 * b.d_px + 50]
-    if wide:
-        raise ValueError(f"box_uncertainty_px must be below d_px / 2 + 50 of every box (pixels), got {u!r}; "
-                         f"box {wide[0]} has d_px {boxes[wide[0]].d_px!r}")
     margin = u + _RING_MARGIN_PX if margin_px is None else _check_number("margin_px", margin_px, ">= 0", "pixels")
     clusters = overlap_clusters(boxes, margin) if split else [list(range(len(boxes)))]
     workers = min(int(workers), len(clusters))

@@ -453,13 +453,15 @@ class OpticalSystem:
             return d.copy()
         # d_pi is single-valued beyond (in front of) both foci; an astigmatic system's mean
         # diameter between its x and y foci hardly changes with z, so it cannot give z there
-        foci = self._axis_foci() if self.astigmatic else (0.0, 0.0)
-        z_edge = max(0.0, *foci) if side == 1 else min(0.0, *foci)
-        if self.astigmatic and np.any(d <= self.d_pi(z_edge) * (1 + 1e-9)):
-            raise ValueError(
-                f"d_pi must be > {self.d_pi(z_edge)!r} m on side={side} of this astigmatic system: between "
-                f"its x and y foci (z = {foci[0]!r} and {foci[1]!r} m) the mean PI diameter does not fix z, "
-                f"got min {float(d.min())!r}")
+        z_edge = 0.0
+        if self.astigmatic:
+            foci = self._axis_foci()
+            z_edge = max(0.0, *foci) if side == 1 else min(0.0, *foci)
+            if np.any(d <= self.d_pi(z_edge) * (1 + 1e-9)):
+                raise ValueError(
+                    f"d_pi must be > {self.d_pi(z_edge)!r} m on side={side} of this astigmatic system: between "
+                    f"its x and y foci (z = {foci[0]!r} and {foci[1]!r} m) the mean PI diameter does not fix "
+                    f"z, got min {float(d.min())!r}")
         if side == 1:
             # d_pi grows towards D_a * s / b_f as z -> infinity; bisection on the monotone branch
             d_max = self.aperture_diameter * self.sensor_distance / self._b_focus * (1 - 1e-9)
@@ -636,7 +638,7 @@ def _pixel_pair(value):
     if len(pair) != 2:
         return None
     for v in pair:
-        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (numbers.Real, np.integer, np.floating)):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
             return None
         if not (math.isfinite(v) and v > 0 and int(v) == v):
             return None

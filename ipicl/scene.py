@@ -231,13 +231,18 @@ class Particles:
             empty = np.zeros(0)
             return Emitters(empty, empty, empty, empty.astype(np.complex128), empty.astype(np.int64))
         theta = system.scattering_angle_at(self.x, self.z)
-        if not ((theta >= 0) & (theta <= np.pi)).all():
-            k = int(np.argmax((theta < 0) | (theta > np.pi)))
+        try:
+            w, amp, valid = emitter_table(system, self.d, theta, orders=orders, threshold=threshold)
+        except ValueError:
+            # emitter_table checks the angles (on every render); which particle, and why, only here
+            bad = (theta < 0) | (theta > np.pi)
+            if not bad.any():
+                raise
+            k = int(np.argmax(bad))
             raise ValueError(
                 f"particle {k} at x = {float(self.x[k])!r} m, z = {float(self.z[k])!r} m is seen at a scattering "
                 f"angle of {float(theta[k])!r} rad, outside [0, pi]: with this system's scattering_angle "
-                f"({system.scattering_angle!r} rad) x must keep theta_0 + atan(x / (n B_1(z))) in [0, pi]")
-        w, amp, valid = emitter_table(system, self.d, theta, orders=orders, threshold=threshold)
+                f"({system.scattering_angle!r} rad) x must keep theta_0 + atan(x / (n B_1(z))) in [0, pi]") from None
         amp = amp * np.exp(1j * illumination_phase(system, self.x, self.z))[:, None]
         rows, cols = np.nonzero(valid)
         # finite: the particle's checked parameters, |w| <= 1 and amplitudes that emitter_table keeps finite
