@@ -354,6 +354,49 @@ def snippet_window(shape, box, u):
     return (r0, c0, max(r1 - r0, 0), max(c1 - c0, 0))
 
 
+#: relative margin of :func:`_d_px_limits` inside the diameters ``z_from_d_pi`` refuses
+_D_PX_MARGIN = 1e-6
+
+
+def _d_px_limits(system, side=1):
+    """PI diameters (pixels) that depths on one side of focus give: the open interval a box's
+    ``d_px`` must lie in.
+
+    Beyond focus the PI grows towards ``D_a |M|`` as z goes to infinity; in front of focus it
+    is largest at the medium's wall (``z = -focal_depth``). An astigmatic system's mean PI
+    diameter does not fix z between its x and y foci, so its smallest is that at the farther
+    focus on the side (``OpticalSystem.z_from_d_pi``). Both ends are pulled in by a relative
+    ``1e-6`` so that every diameter inside maps to a depth.
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    side : {1, -1}
+        1: beyond the focal plane (z > 0); -1: in front of it (z < 0).
+
+    Returns
+    -------
+    (float, float)
+        Lowest and highest PI diameter (pixels), exclusive.
+
+    Examples
+    --------
+    >>> from ipicl import presets
+    >>> [round(v) for v in _d_px_limits(presets.bubble_tank())]
+    [0, 4140]
+    """
+    pitch = system.pixel_pitch
+    if side == 1:
+        high = system.aperture_diameter * abs(system.magnification)
+    else:
+        high = system.d_pi(-system.focal_depth * (1 - 1e-12))
+    low = 0.0
+    if system.astigmatic:
+        foci = system._axis_foci()
+        low = system.d_pi(max(0.0, *foci) if side == 1 else min(0.0, *foci))
+    return low * (1 + _D_PX_MARGIN) / pitch, high * (1 - _D_PX_MARGIN) / pitch
+
+
 def piston_phase(system, x, z):
     """Phase (rad, in [0, 2 pi)) common to all glare points of a particle at (x, z), float64.
 
@@ -405,7 +448,13 @@ class _Problem:
         if not (-0.5 <= box.x_px <= cols - 0.5 and -0.5 <= box.y_px <= rows - 0.5):
             raise ValueError(f"box centre ({box.x_px}, {box.y_px}) lies outside the image of shape {image.shape}")
         pitch = system.pixel_pitch
-        d_lo_px, d_hi_px = max(box.d_px - u, 1.0), box.d_px + u
+        lo_px, hi_px = _d_px_limits(system, st.side)
+        if not lo_px < box.d_px < hi_px:
+            where = "beyond focus (side=1)" if st.side == 1 else "in front of focus (side=-1)"
+            raise ValueError(f"box d_px must be in ({lo_px:.6g}, {hi_px:.6g}) pixels, the PI diameters of depths "
+                             f"{where} in this system, got {box.d_px!r}")
+        # the part of the box's trust interval that a depth on this side of focus gives
+        d_lo_px, d_hi_px = np.clip([max(box.d_px - u, 1.0), box.d_px + u], lo_px, hi_px)
         self.z0 = system.z_from_d_pi(box.d_px * pitch, side=st.side)
         zb = sorted(system.z_from_d_pi(np.array([d_lo_px, d_hi_px]) * pitch, side=st.side))
         x0, y0 = system.from_pixels(box.x_px, box.y_px, self.z0, image.shape)

@@ -1,0 +1,47 @@
+"""The public fitting API on cases away from the presets it was tuned on: other optical systems,
+boxes no depth gives, image dtypes and scales, and honest statuses and uncertainties."""
+
+import numpy as np
+import pytest
+
+import ipicl
+from ipicl import presets
+from ipicl.fit import FitSettings, _Problem
+
+
+@pytest.fixture(scope="module")
+def bubble_image():
+    system = presets.bubble_tank()
+    return system, ipicl.render(system, ipicl.Particles(0.0, 0.0, 5e-3, 100e-6), shape=(120, 120), backend="numpy")
+
+
+@pytest.mark.parametrize("d_px", [5000.0, 1e6])
+def test_box_diameter_no_depth_gives_is_refused_in_pixels(bubble_image, d_px):
+    # beyond focus the bubble preset's PI grows towards D_a |M| = 4139.5 px
+    system, img = bubble_image
+    with pytest.raises(ValueError, match=r"box d_px must be in \(0, 4139.\d+\) pixels.*beyond focus.*got") as err:
+        ipicl.fit_particle(img, system, ipicl.Box(60.0, 60.0, d_px))
+    assert "m beyond focus" not in str(err.value)
+
+
+def test_box_diameter_range_in_front_of_focus_and_astigmatic(bubble_image):
+    system, img = bubble_image
+    # in front of focus the PI is largest at the tank's wall
+    high = system.d_pi(-system.focal_depth * (1 - 1e-12)) / system.pixel_pitch
+    with pytest.raises(ValueError, match=r"box d_px must be in \(0, .*in front of focus \(side=-1\)"):
+        ipicl.fit_particle(img, system, ipicl.Box(60.0, 60.0, 1.01 * high), side=-1)
+    # between an astigmatic system's x and y foci the mean PI diameter does not fix z
+    astig = presets.bubble_tank(focal_length=(0.105, 0.107))
+    low = astig.d_pi(max(astig._axis_foci())) / astig.pixel_pitch
+    with pytest.raises(ValueError, match=rf"box d_px must be in \({low:.4g}\d*, .* pixels"):
+        ipicl.fit_particle(img, astig, ipicl.Box(60.0, 60.0, 0.5 * low))
+
+
+def test_box_interval_reaching_past_the_smallest_astigmatic_diameter_is_clipped():
+    # a box just above the smallest diameter with a wide trust interval: the interval's part
+    # that no depth gives is left out, not refused
+    astig = presets.bubble_tank(focal_length=(0.105, 0.107))
+    low = astig.d_pi(max(astig._axis_foci())) / astig.pixel_pitch
+    img = np.random.default_rng(0).random((200, 200))
+    prob = _Problem(img, astig, ipicl.Box(100.0, 100.0, low + 1.0), 3.0, FitSettings())
+    assert np.isfinite(prob.lower).all() and prob.lower[2] >= max(astig._axis_foci())
