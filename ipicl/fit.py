@@ -1225,7 +1225,7 @@ def _gauss_newton_covariance(image, p, steps, obs, f_min):
     Returns
     -------
     ndarray of shape (K, K)
-        Covariance (m^2).
+        Covariance (m^2); inf on the diagonal of a parameter the model image does not change with.
     """
     base = image(p)
     a, _ = mismatch.fit_gain_offset(base[None], obs)
@@ -1236,11 +1236,15 @@ def _gauss_newton_covariance(image, p, steps, obs, f_min):
         cols.append(a[0] * (image(p + dp) - image(p - dp)).ravel() / (2 * steps[i]))
     jac = np.column_stack(cols + [base.ravel(), np.ones(base.size)])
     norm = np.linalg.norm(jac, axis=0)
-    norm[norm == 0] = 1
+    unseen = norm == 0
+    norm[unseen] = 1
     jn = jac / norm
     free = obs - obs.mean()
     sigma2 = f_min * float((free * free).sum()) / max(base.size - jac.shape[1], 1)
     cov = sigma2 * np.linalg.pinv(jn.T @ jn) / np.outer(norm, norm)
+    # a parameter the model image does not change with (a gain fitted to 0, a snippet the PI
+    # leaves) is not measured at all, where the pseudo-inverse would call it exact
+    cov[unseen, unseen] = np.inf
     return cov[:p.size, :p.size]
 
 

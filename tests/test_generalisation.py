@@ -45,3 +45,16 @@ def test_box_interval_reaching_past_the_smallest_astigmatic_diameter_is_clipped(
     img = np.random.default_rng(0).random((200, 200))
     prob = _Problem(img, astig, ipicl.Box(100.0, 100.0, low + 1.0), 3.0, FitSettings())
     assert np.isfinite(prob.lower).all() and prob.lower[2] >= max(astig._axis_foci())
+
+
+def test_parameters_an_unseen_model_does_not_constrain_get_the_interval_spread(bubble_image):
+    # a negative image: the gain is held at 0, so no parameter changes the model image; the
+    # curvature's pseudo-inverse called x, y and z exact (uncertainty 0)
+    system, img = bubble_image
+    col, row = system.to_pixels(0.0, 0.0, 5e-3, img.shape)
+    fit = ipicl.fit_particle(-img, system, ipicl.Box(float(col), float(row), system.d_pi(5e-3) / system.pixel_pitch))
+    assert fit.status == "low_signal"
+    assert all(np.isfinite(v) and v > 0 for v in fit.uncertainty.values()), fit.uncertainty
+    # at most the uniform spread of its search interval, which it is here
+    px = system.object_pixel_size
+    assert fit.uncertainty["x"] == pytest.approx(2 * px / np.sqrt(12), rel=0.05)
