@@ -446,7 +446,8 @@ class _Problem:
         self.shape = image.shape
         rows, cols = image.shape
         if not (-0.5 <= box.x_px <= cols - 0.5 and -0.5 <= box.y_px <= rows - 0.5):
-            raise ValueError(f"box centre ({box.x_px}, {box.y_px}) lies outside the image of shape {image.shape}")
+            raise ValueError(f"box centre ({box.x_px!r}, {box.y_px!r}) lies outside the image of shape {image.shape}: "
+                             f"box x_px must be in [-0.5, {cols - 0.5}] and y_px in [-0.5, {rows - 0.5}] pixels")
         pitch = system.pixel_pitch
         lo_px, hi_px = _d_px_limits(system, st.side)
         if not lo_px < box.d_px < hi_px:

@@ -58,3 +58,13 @@ def test_parameters_an_unseen_model_does_not_constrain_get_the_interval_spread(b
     # at most the uniform spread of its search interval, which it is here
     px = system.object_pixel_size
     assert fit.uncertainty["x"] == pytest.approx(2 * px / np.sqrt(12), rel=0.05)
+
+
+@pytest.mark.parametrize("x_px,y_px", [(130.0, 60.0), (-3.0, 60.0), (60.0, 119.6)])
+def test_box_centre_off_the_image_is_refused_naming_the_range(bubble_image, x_px, y_px):
+    system, img = bubble_image
+    with pytest.raises(ValueError, match=r"box x_px must be in \[-0.5, 119.5\] and y_px in \[-0.5, 119.5\] pixels"):
+        ipicl.fit_particle(img, system, ipicl.Box(x_px, y_px, 40.0))
+    # in a frame the same box is a failed particle, reported with that message
+    res = ipicl.fit_frame(img, system, [ipicl.Box(x_px, y_px, 40.0)], polish=False, ensemble=0, sweeps=1)
+    assert res.status == ["failed"] and "x_px must be in" in res.fits[0].message
