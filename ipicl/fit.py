@@ -250,9 +250,9 @@ class FitSettings:
             raise ValueError(f"polish_local must be 'nlopt' or 'lm', got {self.polish_local!r}")
         if self.estimate not in ("mean", "map"):
             raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
-        if not (np.isfinite(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
+        if not (_real(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
             raise ValueError(f"branch_dchi2 must be in [0, 100] (chi-square), got {self.branch_dchi2!r}")
-        if int(self.branches) != self.branches or not 0 <= self.branches <= 20:
+        if not (_real(self.branches) and int(self.branches) == self.branches and 0 <= self.branches <= 20):
             raise ValueError(f"branches must be an integer in [0, 20], got {self.branches!r}")
         if self.global_search not in ("grid", "direct"):
             raise ValueError(f"global_search must be 'grid' or 'direct', got {self.global_search!r}")
@@ -263,8 +263,13 @@ class FitSettings:
         for name in ("wide_box_search", "x_scan", "refit_scans"):
             if not (isinstance(getattr(self, name), bool) or getattr(self, name) == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {getattr(self, name)!r}")
-        if not 0 <= self.polish_scan_um <= 50:
+        if not (_real(self.polish_scan_um) and 0 <= self.polish_scan_um <= 50):
             raise ValueError(f"polish_scan_um must be in [0, 50] um, got {self.polish_scan_um!r}")
+
+
+def _real(value):
+    """Whether ``value`` is a finite real number (not a bool, not a string)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and bool(np.isfinite(value))
 
 
 def _real_pair(value):
@@ -273,8 +278,7 @@ def _real_pair(value):
         lo, hi = value
     except (TypeError, ValueError):
         return False
-    return all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) and np.isfinite(v)
-               for v in (lo, hi))
+    return _real(lo) and _real(hi)
 
 
 @dataclass
@@ -1428,6 +1432,7 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     """
     t0 = time.perf_counter()
     st = FitSettings(**settings)
+    _check_system(system, st)
     img = _check_image(image)
     if not isinstance(box, Box):
         raise ValueError(f"box must be an ipicl.Box (x_px, y_px, d_px), got {type(box).__name__}")
@@ -1436,11 +1441,27 @@ def fit_particle(image, system, box, *, box_uncertainty_px=1.0, **settings):
     return _solve(prob, st, t0)
 
 
+def _check_system(system, st):
+    """A ValueError unless ``system`` is an ``OpticalSystem`` whose scattering model holds every
+    diameter of ``st.d_range``: otherwise each particle would fail alone, with the model's
+    message on size parameters in place of the setting's name."""
+    from .optics import OpticalSystem
+    from .scattering.glare import _X_MAX, _X_MIN
+
+    if not isinstance(system, OpticalSystem):
+        raise ValueError(f"system must be an ipicl.OpticalSystem, got {type(system).__name__}")
+    per_x = system.wavelength / (np.pi * system.n_medium)
+    lo, hi = _X_MIN * per_x, _X_MAX * per_x
+    if not lo <= st.d_range[0] < st.d_range[1] <= hi:
+        raise ValueError(f"d_range must lie within [{lo:.4g}, {hi:.4g}] m for this system (size parameters "
+                         f"pi d n_medium / wavelength from {_X_MIN:g} to {_X_MAX:g}, where the scattering model "
+                         f"holds), got {st.d_range!r}")
+
+
 def _check_number(name, value, bound, unit):
     """``value`` as a float where it is a finite real number (not a bool, not a string) with
     ``bound`` (``"> 0"`` or ``">= 0"``); else a ValueError naming ``name``, its range and ``unit``."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and np.isfinite(value)
-    if not (ok and (value > 0 if bound == "> 0" else value >= 0)):
+    if not (_real(value) and (value > 0 if bound == "> 0" else value >= 0)):
         raise ValueError(f"{name} must be a finite number {bound} ({unit}), got {value!r}")
     return float(value)
 

@@ -44,8 +44,8 @@ from .box import Box
 from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
-                  _box_uncertainty, _check_number, _gauss_newton_covariance, _solve, _within_bounds,
-                  piston_phase, snippet_window)
+                  _box_uncertainty, _check_number, _check_system, _gauss_newton_covariance, _real, _solve,
+                  _within_bounds, piston_phase, snippet_window)
 from .render import abs2, footprints, render, render_each
 from .scene import Emitters, Particles
 
@@ -1036,6 +1036,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     """
     t0 = time.perf_counter()
     st = FitSettings(**settings)
+    _check_system(system, st)
     img = _check_image(image)
     try:
         boxes = list(boxes)
@@ -1047,12 +1048,11 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
         raise ValueError("boxes must be ipicl.Box objects (x_px, y_px, d_px), got "
                          f"{type(next(b for b in boxes if not isinstance(b, Box))).__name__}")
     u = _box_uncertainty(box_uncertainty_px, boxes)
-    if int(sweeps) != sweeps or sweeps < 1:
-        raise ValueError(f"sweeps must be an integer >= 1, got {sweeps!r}")
-    if int(joint_max) != joint_max or joint_max < 0:
-        raise ValueError(f"joint_max must be an integer >= 0, got {joint_max!r}")
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    for name, value, low in (("sweeps", sweeps, 1), ("joint_max", joint_max, 0), ("workers", workers, 1)):
+        if not (_real(value) and int(value) == value and value >= low):
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if not isinstance(split, (bool, np.bool_)):
+        raise ValueError(f"split must be True or False, got {split!r}")
     if workers > 1 and st.queue is not None:
         raise ValueError("workers > 1 needs queue=None: an OpenCL queue cannot be sent to other processes "
                          "(each worker opens its own, see PYOPENCL_CTX)")

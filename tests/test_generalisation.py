@@ -68,3 +68,44 @@ def test_box_centre_off_the_image_is_refused_naming_the_range(bubble_image, x_px
     # in a frame the same box is a failed particle, reported with that message
     res = ipicl.fit_frame(img, system, [ipicl.Box(x_px, y_px, 40.0)], polish=False, ensemble=0, sweeps=1)
     assert res.status == ["failed"] and "x_px must be in" in res.fits[0].message
+
+
+@pytest.mark.parametrize("d_range", [(1e-9, 1.0), (20e-6, 1e-2), (0.5e-6, 300e-6)])
+def test_d_range_beyond_the_scattering_model_is_refused_up_front(bubble_image, d_range):
+    # the model holds size parameters pi d n / lambda of 10-20000: 1.27 um to 2.54 mm here; each
+    # particle failed alone, with the model's message, and a frame came back all "failed"
+    system, img = bubble_image
+    box = ipicl.Box(60.0, 60.0, 40.0)
+    with pytest.raises(ValueError, match=r"d_range must lie within \[1.27e-06, 0.002541\] m for this system"):
+        ipicl.fit_particle(img, system, box, d_range=d_range)
+    with pytest.raises(ValueError, match=r"d_range must lie within"):
+        ipicl.fit_frame(img, system, [box], d_range=d_range)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(branches="a"), "branches"), (dict(branches=None), "branches"), (dict(branches=True), "branches"),
+    (dict(branch_dchi2="a"), "branch_dchi2"), (dict(branch_dchi2=None), "branch_dchi2"),
+    (dict(polish_scan_um="a"), "polish_scan_um"), (dict(polish_scan_um=None), "polish_scan_um"),
+])
+def test_settings_of_the_wrong_type_are_refused_by_name(bubble_image, kwargs, match):
+    system, img = bubble_image
+    with pytest.raises(ValueError, match=match):
+        ipicl.fit_particle(img, system, ipicl.Box(60.0, 60.0, 40.0), **kwargs)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(sweeps="a"), "sweeps"), (dict(sweeps=None), "sweeps"), (dict(joint_max="a"), "joint_max"),
+    (dict(joint_max=None), "joint_max"), (dict(workers=None), "workers"), (dict(workers="2"), "workers"),
+    (dict(split="yes"), "split"), (dict(system="bubble"), "system must be an ipicl.OpticalSystem"),
+])
+def test_frame_arguments_of_the_wrong_type_are_refused_by_name(bubble_image, kwargs, match):
+    system, img = bubble_image
+    system = kwargs.pop("system", system)
+    with pytest.raises(ValueError, match=match):
+        ipicl.fit_frame(img, system, [ipicl.Box(60.0, 60.0, 40.0)], **kwargs)
+
+
+def test_a_system_of_the_wrong_type_is_refused_by_name(bubble_image):
+    _, img = bubble_image
+    with pytest.raises(ValueError, match="system must be an ipicl.OpticalSystem, got NoneType"):
+        ipicl.fit_particle(img, None, ipicl.Box(60.0, 60.0, 40.0))
