@@ -290,8 +290,8 @@ class ParticleFit:
     x, y, z, d : float
         Fitted centre (m) and diameter (m).
     status : str
-        ``"ok"``; ``"at_bound"`` (a parameter ended on its bound: the box uncertainty may be too
-        small); ``"low_signal"`` (the particle explains the snippet at less than
+        ``"ok"``; ``"at_bound"`` (a parameter ended on its bound: the box uncertainty, or for d
+        ``d_range``, may be too small); ``"low_signal"`` (the particle explains the snippet at less than
         :data:`LOW_SIGNIFICANCE` noise sigma: the frame barely shows it, its parameters are not
         to be trusted); ``"no_fringes"`` (one glare point at the particle's scattering angle and
         diameter, e.g. droplets in air between about 83 and 138 deg: no fringes, d is not
@@ -1694,6 +1694,9 @@ def _finish(prob, st, t0, initial, final, unc):
         # the bound is the likelier cause of a poor fit too: report it first
         names = [n for n, b in zip("xyzd", on_bound) if b]
         status, message = "at_bound", f"{', '.join(names)} on the bound of the search interval"
+        if on_bound[3]:
+            # d's interval is the setting, not the box: a wider box would not free it
+            message += f" (d: d_range {st.d_range[0] * 1e6:g}-{st.d_range[1] * 1e6:g} um)"
         if poor:
             message += f"; SSIM of the fitted image {-p_coh:.2f} < 0.05"
     elif poor:

@@ -109,3 +109,15 @@ def test_a_system_of_the_wrong_type_is_refused_by_name(bubble_image):
     _, img = bubble_image
     with pytest.raises(ValueError, match="system must be an ipicl.OpticalSystem, got NoneType"):
         ipicl.fit_particle(img, None, ipicl.Box(60.0, 60.0, 40.0))
+
+
+def test_a_diameter_on_the_end_of_d_range_names_d_range():
+    # the box bounds x, y and z, d_range bounds d: a wider box would not free it
+    system = presets.bubble_tank()
+    shape = (120, 120)
+    img = ipicl.render(system, ipicl.Particles(0.0, 0.0, 4.5e-3, 300e-6), shape=shape, backend="numpy")
+    col, row = system.to_pixels(0.0, 0.0, 4.5e-3, shape)
+    fit = ipicl.fit_particle(img, system, ipicl.Box(float(col), float(row), system.d_pi(4.5e-3) / system.pixel_pitch))
+    assert fit.status == "at_bound"
+    assert fit.message.endswith("on the bound of the search interval (d: d_range 20-300 um)"), fit.message
+    assert abs(fit.d - 300e-6) < 1e-8
