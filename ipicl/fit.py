@@ -305,8 +305,13 @@ class ParticleFit:
     mismatch : dict
         Final ``position`` (P_pos, no interference), ``diameter`` (P_dia), ``coherent`` (P_pos of
         the image with interference), ``total`` (P_pos + P_dia), ``residual`` (1 - R^2 of the
-        image with interference) and ``significance`` (noise sigma by which the particle stands out
-        of its snippet, :func:`significance`).
+        image with interference), ``significance`` (noise sigma by which the particle stands out
+        of its snippet, :func:`significance`) and ``structure`` (the residual's neighbour
+        correlation in standard errors of white noise, ``mismatch.residual_structure``: about 1
+        where the model explains the snippet to its pixel noise; above about 5 the residual holds
+        what the model does not explain, e.g. a background gradient, saturation, a wrong optical
+        system or an unmodelled neighbour, and the uncertainties, which are statistical, do not
+        cover that error; also large for noise-free images).
     evaluations : int
         Forward-model evaluations.
     seconds : float
@@ -1675,7 +1680,10 @@ def _finish(prob, st, t0, initial, final, unc):
         p_pos = prob.p_pos(final)
         p_dia = prob.p_dia(final)
         p_coh = prob.p_coherent(final) - p_dia
-        p_res = prob.p_residual(final)
+        img = prob._render(final, "intensity")[None]
+        # what p_residual computes, from the one render the structure test reads too
+        p_res = float(prob._residual(img)[0])
+        structure = mismatch.residual_structure(mismatch._residual_rows(img, prob.snip)[0].reshape(prob.obs.shape))
     except Exception as exc:
         return _failed(prob, st, t0, initial, exc)
     sig = significance(prob.p_residual_others(), p_res, prob.obs.size)
@@ -1704,5 +1712,5 @@ def _finish(prob, st, t0, initial, final, unc):
     unc = _within_bounds(unc, prob.lower, prob.upper)
     return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
                        dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia, residual=p_res,
-                            significance=sig), prob.evals,
+                            significance=sig, structure=structure), prob.evals,
                        time.perf_counter() - t0, initial, message)

@@ -15,6 +15,10 @@ and offset, i.e. 1 - R^2 of the linear fit. For white Gaussian pixel noise it is
 log-likelihood up to scale, so its minimum over (x, y, z, d) is the maximum-likelihood estimate and
 its differences between candidates are likelihood ratios (``ipicl.fit`` uses both).
 
+Structure: ``residual_structure`` tells a residual of pixel noise from one that holds what the model
+does not explain, by the correlation of neighbouring residual pixels in standard errors of white
+noise; it needs no noise level, so it holds for clipped and quantised camera frames too.
+
 The SSIM and NCC functionals lie in [-1, 1] (lower is better) and take a batch of simulated snippets,
 shape (K, M, N), so a global search or finite differences evaluate many candidates at once.
 """
@@ -26,7 +30,7 @@ from scipy import ndimage
 from .render import abs2
 
 __all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch",
-           "glare_columns", "phase_free_mismatch"]
+           "residual_structure", "glare_columns", "phase_free_mismatch"]
 
 _K1, _K2, _WIN = 0.01, 0.03, 7
 
@@ -253,6 +257,51 @@ def _residual_rows(sim, snip):
     r *= -a[:, None]
     r += snip.free
     return r
+
+
+def residual_structure(residual):
+    """Lag-1 correlation of a residual image, in standard errors of white pixel noise.
+
+    The correlation of neighbouring pixels of ``obs - a sim - b`` along the rows and along the
+    columns, each times the square root of its number of pixel pairs, the larger in magnitude:
+    about ``|N(0, 1)|`` where the model explains the snippet to its pixel noise, whatever that
+    noise's level, clipping or quantisation; large where the residual holds structure the model
+    does not explain (a background gradient, saturated pixels, a wrong optical system, an
+    unmodelled neighbour), and for a noise-free frame, whose residual is all structure.
+
+    Parameters
+    ----------
+    residual : ndarray of shape (M, N)
+        Residual image (image units), finite.
+
+    Returns
+    -------
+    float
+        ``max(|rho_x| sqrt(n_x), |rho_y| sqrt(n_y))`` (standard errors, >= 0); 0 for a residual
+        that is constant.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> bool(residual_structure(rng.normal(size=(100, 100))) < 4)
+    True
+    >>> ramp = np.add.outer(np.arange(100.0), np.arange(100.0)) / 100
+    >>> bool(residual_structure(ramp + rng.normal(size=(100, 100))) > 10)
+    True
+    """
+    r = np.asarray(residual, dtype=np.float64)
+    if r.ndim != 2 or min(r.shape) < 2:
+        raise ValueError(f"residual must be a 2-D image of at least 2 x 2 pixels, got shape {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("residual must be finite (no NaN or inf pixels)")
+    r = r - r.mean()
+    total = float(np.einsum("ij,ij->", r, r))
+    if total == 0:
+        return 0.0
+    along_rows = float(np.einsum("ij,ij->", r[:, 1:], r[:, :-1])) / total
+    along_cols = float(np.einsum("ij,ij->", r[1:], r[:-1])) / total
+    return float(max(abs(along_rows) * np.sqrt(r[:, 1:].size), abs(along_cols) * np.sqrt(r[1:].size)))
 
 
 def spectrum(img, pad=2):

@@ -121,3 +121,50 @@ def test_a_diameter_on_the_end_of_d_range_names_d_range():
     assert fit.status == "at_bound"
     assert fit.message.endswith("on the bound of the search interval (d: d_range 20-300 um)"), fit.message
     assert abs(fit.d - 300e-6) < 1e-8
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("kind", ["gaussian", "clipped", "8-bit"])
+def test_residual_structure_of_white_noise_is_of_order_one(seed, kind):
+    # white noise of any level, clipping or quantisation: |N(0, 1)| per axis, the larger of two
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.1, 0.3, (90, 110))
+    if kind == "clipped":
+        noise = np.clip(noise, 0.0, 1.0)
+    elif kind == "8-bit":
+        noise = np.round(np.clip(noise, 0.0, 1.0) * 255)
+    assert ipicl.mismatch.residual_structure(noise) < 4.0
+
+
+def test_residual_structure_sees_a_gradient_the_noise_hides():
+    rng = np.random.default_rng(0)
+    ramp = np.linspace(0.0, 0.1, 110)[None, :] * np.ones((90, 1))
+    noise = rng.normal(0.0, 0.1, (90, 110))
+    assert ipicl.mismatch.residual_structure(noise) < 4.0
+    assert ipicl.mismatch.residual_structure(noise + ramp) > 6.0
+    assert ipicl.mismatch.residual_structure(np.full((5, 5), 3.0)) == 0.0
+    with pytest.raises(ValueError, match="residual must be finite"):
+        ipicl.mismatch.residual_structure(np.where(noise > 0.2, np.nan, noise))
+
+
+def _noisy_bubble(extra):
+    system = presets.bubble_tank()
+    z = 5e-3
+    img = ipicl.render(system, ipicl.Particles(0.0, 0.0, z, 120e-6), shape=(150, 150), backend="numpy")
+    rng = np.random.default_rng(3)
+    img = extra(img / img.max()) + rng.normal(0.0, 0.01, img.shape)
+    col, row = system.to_pixels(0.0, 0.0, z, img.shape)
+    return system, img, ipicl.Box(float(col) + 0.3, float(row) - 0.3, system.d_pi(z) / system.pixel_pitch + 0.4)
+
+
+def test_fit_reports_the_structure_its_model_leaves_in_the_residual():
+    """A background gradient the model has no term for: the fit's residual keeps it, and the
+    particle says so (ground truth: the same particle without the gradient)."""
+    system, clean, box = _noisy_bubble(lambda im: im)
+    fit = ipicl.fit_particle(clean, system, box)
+    assert fit.status == "ok" and abs(fit.d - 120e-6) < 0.05e-6
+    assert 0.0 <= fit.mismatch["structure"] < 4.0
+    ramp = np.linspace(0.0, 0.3, clean.shape[1])[None, :]
+    system, tilted, box = _noisy_bubble(lambda im: im + ramp)
+    fit = ipicl.fit_particle(tilted, system, box)
+    assert fit.mismatch["structure"] > 20.0
