@@ -232,11 +232,23 @@ def _write_frame(path, img):
         raise ValueError(f"--out must end in .tif, .tiff, .png or .npy, got {path.name!r}")
 
 
+# What ``ipicl render --out`` writes, by ending: a lossy or 8-bit format other than the viewing
+# PNG would be mistaken for a frame to fit, so the others are refused before the render.
+_RENDER_OUTPUTS = {".png": "8-bit PNG for viewing (gamma 0.5: fit the .npy or a .tif instead)",
+                   ".tif": "16-bit linear TIFF", ".tiff": "16-bit linear TIFF",
+                   ".npy": "the float64 values"}
+
+
 def cmd_render(args):
     """Render a frame of particles (CSV with x, y, z, d in metres) to a picture and a .npy array."""
     import ipicl
     from .synth import add_noise
 
+    out = Path(args.out)
+    what = _RENDER_OUTPUTS.get(out.suffix.lower())
+    if what is None:
+        raise ValueError(f"--out must end in {', '.join(_RENDER_OUTPUTS)} (PNG for viewing, TIFF or .npy for "
+                         f"fitting), got {out.name!r}")
     table = read_table(args.particles, ["x", "y", "z", "d"])
     system = _system(args)
     shape = tuple(args.shape) if args.shape else system.sensor_shape
@@ -247,18 +259,17 @@ def cmd_render(args):
         if args.noise_var < 0:
             raise ValueError(f"--noise-var must be >= 0, got {args.noise_var!r}")
         img = add_noise(img, np.random.default_rng(args.seed), mean=args.noise_mean, var=args.noise_var)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    values = out.with_suffix(".npy")
     if out.suffix.lower() in (".tif", ".tiff"):
         _write_frame(out, img)
-        what = "16-bit linear TIFF"
-    else:
+    elif out.suffix.lower() == ".png":
         save_png(out, img)
-        what = "8-bit PNG for viewing (gamma 0.5: fit the .npy or a .tif instead)"
-    np.save(out.with_suffix(".npy"), img)
+    np.save(values, img)
     noise = "" if args.noise_var is None else f", noise mean {args.noise_mean:g} variance {args.noise_var:g}"
     print(f"rendered {len(table['x'])} particles, {shape[1]} x {shape[0]} px on {_device_line(queue)}{noise}")
-    print(f"wrote {out.resolve()} ({what}) and {out.with_suffix('.npy').resolve()}")
+    beside = "" if values == out else f" and {values.resolve()} (the float64 values)"
+    print(f"wrote {out.resolve()} ({what}){beside}")
     return 0
 
 
@@ -545,8 +556,9 @@ The CSV holds x, y, z, d in metres (header row). A .png is gamma-encoded for vie
 .npy written beside it, or write a .tif (linear 16 bit).""")
     p.add_argument("particles", help="CSV with columns x, y, z, d (metres)")
     _add_system_args(p)
-    p.add_argument("--out", default="frame.png", help="output .png (viewing) or .tif (16-bit linear); a .npy "
-                                                      "with the values is written beside it")
+    p.add_argument("--out", default="frame.png", help="output .png (8-bit, gamma 0.5: viewing), .tif/.tiff "
+                                                      "(16-bit linear: fitting) or .npy (float64 values); a .npy "
+                                                      "with the values is written beside a picture")
     p.add_argument("--shape", type=int, nargs=2, metavar=("ROWS", "COLS"), help="frame shape (default: sensor)")
     p.add_argument("--precision", choices=("single", "double"), default="single")
     p.add_argument("--noise-var", type=float, default=None,

@@ -1,0 +1,44 @@
+"""The ``ipicl`` command as a new user meets it: what it says it wrote, what it refuses up front."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from ipicl.cli import main
+from ipicl.frames_io import read_frame
+from ipicl.io import write_table
+from ipicl.pipeline import run_frames
+from test_pipeline import SYSTEM, make_frames
+
+FAST = ["--no-polish", "--ensemble", "0", "--sweeps", "1"]
+
+
+@pytest.fixture(scope="module")
+def one_frame(tmp_path_factory):
+    return make_frames(tmp_path_factory.mktemp("one"), 1, "tif")
+
+
+@pytest.fixture
+def particles_csv(tmp_path):
+    path = tmp_path / "p.csv"
+    write_table(path, {"x": [0.0], "y": [0.0], "z": [3e-3], "d": [100e-6]})
+    return path
+
+
+@pytest.mark.parametrize("name", ["x.jpg", "x.bmp", "x"])
+def test_render_refuses_an_output_it_cannot_write_as_documented(tmp_path, capsys, particles_csv, name):
+    assert main(["render", str(particles_csv), "--shape", "96", "112", "--out", str(tmp_path / name)]) == 1
+    err = capsys.readouterr().err
+    assert "--out" in err and ".png" in err and ".tif" in err and ".npy" in err
+    assert [p.name for p in tmp_path.iterdir()] == ["p.csv"]
+
+
+def test_render_npy_output_says_what_it_wrote(tmp_path, capsys, particles_csv):
+    out = tmp_path / "frame.npy"
+    assert main(["render", str(particles_csv), "--shape", "96", "112", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "PNG" not in said and "float64" in said
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frame.npy", "p.csv"]
+    assert np.load(out).shape == (96, 112)
