@@ -400,6 +400,12 @@ def cmd_fit(args):
                                                      else "FAILED"))
 
     progress = None if args.quiet else show_progress
+    if not args.no_pictures:
+        from .plots import SMALLEST_SIDE_PX
+
+        if args.picture_size < SMALLEST_SIDE_PX:
+            raise ValueError(f"--picture-size must be >= {SMALLEST_SIDE_PX} px (or --no-pictures), "
+                             f"got {args.picture_size}")
     out = Path(args.out)
     run = run_frames(args.frames, system, boxes=args.boxes, workers=args.workers, scheduler=args.scheduler,
                      out=out, resume=args.resume, box_uncertainty_px=args.box_uncertainty_px, sweeps=args.sweeps,
@@ -409,6 +415,9 @@ def cmd_fit(args):
     ok = tot["done"] + tot["skipped"]
     for f in run.failed:
         print(f"ipicl fit: skipped bad frame {f['path']}: {f['reason']}", file=sys.stderr)
+    for rec in run.frames:
+        for text in rec.get("warnings") or ():
+            print(f"ipicl fit: frame {rec['frame']}: {text}", file=sys.stderr)
     if not args.quiet:
         ex = run.info["execution"]
         where = f"Dask scheduler {ex['scheduler']}" if ex["mode"] == "dask" else \
@@ -423,7 +432,8 @@ def cmd_fit(args):
         print(f"particles: {tot['particles']}" + (f" ({by})" if by else ""))
         for dev in run.info["devices"]:
             print(f"device: {dev}")
-        print(f"wrote {out.resolve() / 'particles.csv'}, run.json" + ("" if args.no_pictures else ", pictures/"))
+        drawn = sum(len(rec.get("pictures", ())) for rec in run.frames if rec["status"] == "done")
+        print(f"wrote {out.resolve() / 'particles.csv'}, run.json" + (f", pictures/ ({drawn} PNGs)" if drawn else ""))
     return 0 if ok > 0 else 1
 
 
@@ -642,8 +652,8 @@ errors of --box-error-px, standing in for a detector).""")
     g.add_argument("--resume", action="store_true", help="skip frames already finished in --out")
     g.add_argument("--device", type=int, default=None, metavar="INDEX", help="OpenCL device index (see `ipicl info`)")
     g.add_argument("--no-pictures", action="store_true", help="write no overlay/residual PNGs")
-    g.add_argument("--picture-size", type=int, default=1280, metavar="PX", help="longest side of an overlay (px, default "
-                                                                   "%(default)s)")
+    g.add_argument("--picture-size", type=int, default=1280, metavar="PX", help="longest side of an overlay (px, at least "
+                   "64, default %(default)s; the residual sheet is 1.5x wider)")
     g.add_argument("--quiet", action="store_true", help="no progress bar or summary (errors still go to stderr)")
     p.set_defaults(func=cmd_fit)
 

@@ -543,6 +543,12 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         raise ValueError(f"system must be an OpticalSystem, got {type(system).__name__}")
     if resume and out is None:
         raise ValueError("resume needs out (the folder of the run to resume)")
+    if pictures and out is not None and max_side is not None:
+        from .plots import SMALLEST_SIDE_PX
+
+        # checked here, not where each frame's pictures are drawn after its fit
+        if not (int(max_side) == max_side and max_side >= SMALLEST_SIDE_PX):
+            raise ValueError(f"max_side must be an integer >= {SMALLEST_SIDE_PX} pixels or None, got {max_side!r}")
     if roll is not None and not (isinstance(roll, str) and roll == "auto"):
         from .frames_io import _check_angle
 
@@ -604,6 +610,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
             key = res["key"]
             rec = {k: res[k] for k in ("path", "status", "reason", "n_boxes", "seconds", "device", "host", "pid",
                                        "warnings", "roll")}
+            rec["pictures"] = sorted(res["pictures"])
             rec = {"frame": key, **rec, "n_particles": len(res["rows"]),
                    "particles_by_status": _count(r["status"] for r in res["rows"])}
             rec["fingerprint"] = fingerprints[key]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["STATUS_COLOURS", "overlay", "residual_panels", "model_image", "pi_circles", "png_bytes", "write_png"]
+__all__ = ["STATUS_COLOURS", "SMALLEST_SIDE_PX", "overlay", "residual_panels", "model_image", "pi_circles", "png_bytes", "write_png"]
 
 #: Circle colour of a fitted particle by its status (RGB).
 STATUS_COLOURS = {
@@ -21,6 +21,9 @@ STATUS_COLOURS = {
     "failed": (255, 40, 40),
 }
 _BOX_COLOUR = (0, 200, 255)
+
+#: Smallest ``max_side`` (pixels) of a picture: below it the labels and circles are unreadable.
+SMALLEST_SIDE_PX = 64
 
 
 def _grey(image, top=None, gamma=0.5):
@@ -47,8 +50,8 @@ _MIN_SIDE = 480
 
 
 def _scale_for(shape, max_side):
-    if max_side is not None and int(max_side) < 64:
-        raise ValueError(f"max_side must be >= 64 pixels or None, got {max_side!r}")
+    if max_side is not None and int(max_side) < SMALLEST_SIDE_PX:
+        raise ValueError(f"max_side must be >= {SMALLEST_SIDE_PX} pixels or None, got {max_side!r}")
     side = max(shape[:2])
     if max_side is not None and side > int(max_side):
         return int(max_side) / side
@@ -344,7 +347,7 @@ def residual_panels(observed, model, max_side=1800, titles=("observed", "model",
 
     gap = 4
     m, n = obs.shape
-    scale = _scale_for((m, 3 * n), None if max_side is None else max(64, int(max_side) - 2 * gap))
+    scale = _scale_for((m, 3 * n), None if max_side is None else max(SMALLEST_SIDE_PX, int(max_side) - 2 * gap))
     panels = [_resized(p, scale) for p in (grey(obs), grey(mod), _diverging(res, limit))]
     font = _font(14)
     head = 20

@@ -42,3 +42,28 @@ def test_render_npy_output_says_what_it_wrote(tmp_path, capsys, particles_csv):
     assert "PNG" not in said and "float64" in said
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frame.npy", "p.csv"]
     assert np.load(out).shape == (96, 112)
+
+
+def test_picture_size_too_small_is_refused_before_any_frame(tmp_path, capsys, one_frame):
+    paths, _ = one_frame
+    out = tmp_path / "out"
+    assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", str(paths[0].parent / "boxes"),
+                 "--picture-size", "0", "--out", str(out), "--workers", "1", *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "--picture-size" in err and "64" in err
+    assert not (out / "frames").exists()
+
+
+def test_run_frames_refuses_a_picture_size_it_cannot_draw(tmp_path):
+    with pytest.raises(ValueError, match="max_side must be an integer >= 64"):
+        run_frames([tmp_path / "missing.tif"], SYSTEM, out=tmp_path / "out", workers=1, max_side=10)
+    assert not (tmp_path / "out").exists()
+    # without pictures the size does not matter
+    run_frames([tmp_path / "missing.tif"], SYSTEM, out=tmp_path / "out", workers=1, max_side=10, pictures=False)
+
+
+def test_summary_names_only_pictures_written(tmp_path, capsys):
+    np.save(tmp_path / "blank.npy", np.zeros((64, 64)))  # no PI found: the frame fails, no picture
+    assert main(["fit", str(tmp_path / "blank.npy"), "--preset", "bubble_tank", "--out", str(tmp_path / "o"),
+                 "--workers", "1", *FAST]) == 1
+    assert "pictures/" not in capsys.readouterr().out
