@@ -6,18 +6,52 @@ gamma would: write frames for fitting linearly (16-bit TIFF, or the ``.npy`` bes
 PNG), never a gamma-encoded PNG made for viewing.
 """
 
+import contextlib
+import logging
+import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_frame", "frame_paths", "derotate", "derotated_pixels", "derotated_boxes", "original_pixels",
+__all__ = ["read_frame", "FrameWarning", "frame_paths", "derotate", "derotated_pixels", "derotated_boxes", "original_pixels",
            "turned_shape", "FRAME_SUFFIXES"]
 
 #: File name endings taken as frames when a folder is given (case-insensitive).
 FRAME_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".npy")
 
+class FrameWarning(UserWarning):
+    """A frame was read, but its reader reported a problem with the file (e.g. a bad TIFF tag)."""
+
+
 # ITU-R BT.709 luma weights, as skimage.color.rgb2gray: colour cameras' raw RGB is linear.
 _LUMA = np.array([0.2125, 0.7154, 0.0721])
+
+
+class _Collect(logging.Handler):
+    """Keeps the messages this thread logs (a Dask worker reads frames in several threads)."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.thread = threading.get_ident()
+        self.messages = []
+
+    def emit(self, record):
+        if record.thread == self.thread:
+            self.messages.append(record.getMessage())
+
+
+@contextlib.contextmanager
+def _reader_messages():
+    """The messages tifffile logs meanwhile, as a list: they say why a file is bad, and without a
+    handler of the user's own logging would print them bare on stderr."""
+    log = logging.getLogger("tifffile")
+    collect = _Collect()
+    log.addHandler(collect)
+    try:
+        yield collect.messages
+    finally:
+        log.removeHandler(collect)
 
 
 def _read_raw(path):
@@ -62,7 +96,14 @@ def read_frame(path):
     ------
     ValueError
         If the file is missing, empty, not an image, holds several pages or frames, is smaller
-        than 8 x 8 pixels, or holds non-finite values; the message names the file.
+        than 8 x 8 pixels, or holds non-finite values; the message names the file and gives
+        what the reader logged about it.
+
+    Warns
+    -----
+    FrameWarning
+        Where the reader logged a problem with a file it read nonetheless (tifffile's messages,
+        which would otherwise go to stderr bare).
 
     Examples
     --------
@@ -74,17 +115,27 @@ def read_frame(path):
     >>> img.shape, img.dtype, float(img[0, 0])
     ((16, 20), dtype('float64'), 4000.0)
     """
+    img, told = _read_frame(path)
+    for text in told:
+        warnings.warn(f"frame {path}: {text}", FrameWarning, stacklevel=2)
+    return img
+
+
+def _read_frame(path):
+    """:func:`read_frame`'s image, and the reader's messages about the file (list of str)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"frame {path}: no such file")
     if path.stat().st_size == 0:
         raise ValueError(f"frame {path}: the file is empty")
-    try:
-        raw = np.asarray(_read_raw(path))
-    except Exception as exc:  # every reader has its own exceptions: all mean "not an image we read"
-        raise ValueError(f"frame {path}: cannot be read as an image ({type(exc).__name__}: {exc})") from None
+    with _reader_messages() as told:
+        try:
+            raw = np.asarray(_read_raw(path))
+        except Exception as exc:  # every reader has its own exceptions: all mean "not an image we read"
+            why = "; ".join([f"{type(exc).__name__}: {exc}", *told])
+            raise ValueError(f"frame {path}: cannot be read as an image ({why})") from None
     if raw.size == 0:
-        raise ValueError(f"frame {path}: cannot be read as an image (no pixel data)")
+        raise ValueError(f"frame {path}: cannot be read as an image ({'; '.join(told) or 'no pixel data'})")
     if raw.ndim == 3 and raw.shape[-1] in (3, 4):
         if raw.dtype.kind not in "biuf":
             raise ValueError(f"frame {path}: pixel type {raw.dtype} is not a number")
@@ -101,7 +152,7 @@ def read_frame(path):
     img = raw.astype(np.float64)
     if not np.all(np.isfinite(img)):
         raise ValueError(f"frame {path}: holds NaN or infinite pixels")
-    return img
+    return img, list(told)
 
 
 def frame_paths(items):

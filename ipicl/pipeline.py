@@ -200,7 +200,7 @@ def fit_one_frame(task):
     from .detect import detect, fringe_roll
     from .fit import FitSettings
     from .frame import fit_frame
-    from .frames_io import derotate, derotated_boxes, original_pixels, read_frame
+    from .frames_io import _read_frame, derotate, derotated_boxes, original_pixels
 
     t0 = time.perf_counter()
     out = _failed(task, "", host=platform.node(), pid=os.getpid())
@@ -212,7 +212,9 @@ def fit_one_frame(task):
             settings["queue"] = queue
         st = FitSettings(**settings)
         system = task["system"]
-        image = read_frame(task["path"])
+        # the reader's complaints about a file it read go to the frame's record, not bare to stderr
+        image, told = _read_frame(task["path"])
+        out["warnings"].extend(f"read: {text}" for text in told)
         t1 = time.perf_counter()
         out["seconds"]["read"] = t1 - t0
         stage = "detect"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ipicl.cli import main
-from ipicl.frames_io import read_frame
+from ipicl.frames_io import FrameWarning, read_frame
 from ipicl.io import write_table
 from ipicl.pipeline import run_frames
 from test_pipeline import SYSTEM, make_frames
@@ -67,3 +67,46 @@ def test_summary_names_only_pictures_written(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "blank.npy"), "--preset", "bubble_tank", "--out", str(tmp_path / "o"),
                  "--workers", "1", *FAST]) == 1
     assert "pictures/" not in capsys.readouterr().out
+
+
+def test_tifffile_messages_go_into_the_error_not_to_stderr(tmp_path, capfd):
+    bad = tmp_path / "corrupt.tif"
+    bad.write_bytes(b"II*\x00" + bytes(range(256)) * 4)
+    with pytest.raises(ValueError, match="corrupt.tif.*invalid offset"):
+        read_frame(bad)
+    assert capfd.readouterr().err == ""
+    assert logging.getLogger("tifffile").handlers == []
+
+
+def _tiff_with_a_bad_tag(path, image):
+    """A TIFF that tifffile reads, logging that one of its tags points past the file's end."""
+    import struct
+
+    import tifffile
+
+    tifffile.imwrite(path, image, extratags=[(65000, "s", 0, "x" * 40, True)])
+    with tifffile.TiffFile(path) as tif:
+        at = tif.pages[0].tags[65000].offset + 8
+    data = bytearray(path.read_bytes())
+    data[at:at + 4] = struct.pack("<I", 10 ** 8)
+    path.write_bytes(bytes(data))
+
+
+def test_tifffile_complaint_about_a_readable_frame_is_a_warning(tmp_path, capfd):
+    path = tmp_path / "badtag.tif"
+    _tiff_with_a_bad_tag(path, np.full((16, 20), 7, np.uint16))
+    with pytest.warns(FrameWarning, match="badtag.tif.*invalid value offset"):
+        assert read_frame(path).shape == (16, 20)
+    assert capfd.readouterr().err == ""
+
+
+def test_fit_records_and_reports_the_readers_complaint(tmp_path, capfd):
+    path = tmp_path / "blank.tif"
+    _tiff_with_a_bad_tag(path, np.zeros((64, 64), np.uint16))  # read, then no PI found
+    assert main(["fit", str(path), "--preset", "bubble_tank", "--out", str(tmp_path / "o"), "--workers", "1",
+                 "--quiet"]) == 1
+    err = capfd.readouterr().err.splitlines()
+    assert all(line.startswith("ipicl fit: ") for line in err), err
+    assert any("frame blank: read: " in line and "invalid value offset" in line for line in err)
+    (rec,) = json.loads((tmp_path / "o" / "run.json").read_text())["frames"]
+    assert "invalid value offset" in rec["warnings"][0]
