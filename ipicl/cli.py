@@ -359,7 +359,7 @@ def _parse_set(items):
 
 def cmd_fit(args):
     """Detect and fit every particle of camera frames; write particles.csv, run.json and pictures."""
-    from .pipeline import run_frames
+    from .pipeline import _check_detection, run_frames
 
     system = _system(args)
     settings = {}
@@ -379,6 +379,9 @@ def cmd_fit(args):
     for name in ("min_radius_px", "max_radius_px", "threshold"):
         if getattr(args, name) is not None:
             detection[name] = getattr(args, name)
+    # refused here, in the options' names, rather than by run_frames in the detector's
+    _check_detection(detection, system, labels={"z_range_m": "--z-range-mm (z_range_m, m)", "threshold": "--threshold",
+                                                "min_radius_px": "--min-radius-px", "max_radius_px": "--max-radius-px"})
     roll = None
     if args.roll is not None:
         if args.roll == "auto":

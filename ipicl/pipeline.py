@@ -226,7 +226,7 @@ def fit_one_frame(task):
             # are dropped either way (a bubble's two discs are two circles), sought along the
             # roll ("auto": measured)
             boxes = detect(image, system if "z_range_m" in det else None, roll=0.0 if roll is None else roll,
-                           glare_partners=True, **det)
+                           **{"glare_partners": True, **det})
             if not boxes:
                 raise ValueError("no particle image found by the detector (see the detection settings)")
         elif isinstance(spec, (str, Path)):
@@ -363,15 +363,70 @@ def _check_settings(settings, serial):
     return record
 
 
-def _check_detection(detection):
-    from .detect import detect
+def _check_detection(detection, system, labels=None):
+    """``detection`` (keyword arguments of :func:`ipicl.detect.detect`) checked before any frame runs.
+
+    Parameters
+    ----------
+    detection : dict
+        The settings; ``z_range_m`` (m) makes the system set the radius range, as in
+        :func:`fit_one_frame`.
+    system : OpticalSystem
+    labels : dict of str to str, optional
+        How the messages name a setting (``ipicl fit``: its option), default the setting's name.
+
+    Returns
+    -------
+    dict
+        A copy of ``detection``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown setting (naming the allowed ones) or a value the detector refuses (naming
+        the setting, its type as documented and the detector's reason, which gives the range).
+    """
+    from .detect import _radius_range, detect
 
     # the roll is the run's own setting (run_frames roll), given to the detector from there
-    allowed = [p for p in inspect.signature(detect).parameters if p not in ("image", "system", "roll")]
+    params = inspect.signature(detect).parameters
+    allowed = [p for p in params if p not in ("image", "system", "roll")]
     unknown = sorted(set(detection) - set(allowed))
     if unknown:
         raise ValueError(f"detection: unknown setting(s) {unknown}; allowed: {allowed}")
+    labels = labels or {}
+
+    def refused(keys, exc):
+        said = ", ".join(f"{labels.get(k, k)}={detection[k]!r}" for k in keys if k in detection)
+        types = "; ".join(_documented_type(detect, k) for k in keys if k in detection)
+        return ValueError(f"detection: {said} is not allowed: {exc} (ipicl.detect.detect: {types})")
+
+    # the radius range is one check of three settings (with a depth range the system sets it)
+    radii = ("min_radius_px", "max_radius_px", "z_range_m")
+    if any(k in detection for k in radii):
+        try:
+            _radius_range(system if "z_range_m" in detection else None,
+                          *(detection.get(k) for k in radii))
+        except Exception as exc:  # a malformed value raises whatever its use raises: all mean "refused"
+            raise refused(radii, exc) from None
+    # each other setting on a flat probe frame: detect checks its settings before it looks at the
+    # frame, and finds nothing on a flat one (radius 3 px: the smallest, kept on any 8 x 8 frame)
+    probe = np.zeros((8, 8))
+    for key in sorted(set(detection) - set(radii)):
+        try:
+            detect(probe, None, min_radius_px=3.0, max_radius_px=3.0, **{key: detection[key]})
+        except Exception as exc:
+            raise refused([key], exc) from None
     return dict(detection)
+
+
+def _documented_type(func, name):
+    """``name : type`` as ``func``'s numpydoc Parameters section gives it, else ``name``."""
+    for line in (func.__doc__ or "").splitlines():
+        head, sep, kind = line.strip().partition(" : ")
+        if sep and name in (n.strip() for n in head.split(",")):
+            return f"{name} : {kind}"
+    return name
 
 
 def _boxes_specs(boxes, paths):
@@ -559,7 +614,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
     n_local = min(requested, len(paths))
     serial = scheduler is None and n_local <= 1
     settings_record = _check_settings(settings, serial)
-    detection = _check_detection(detection or {})
+    detection = _check_detection(detection or {}, system)
     system_toml = dumps_system(system)
     specs = _boxes_specs(boxes, paths)
 
@@ -694,7 +749,8 @@ def fit_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         Passes over each overlap cluster (see :func:`ipicl.fit_frame`).
     detection : dict, optional
         Keyword arguments of :func:`ipicl.detect.detect`; with ``z_range_m`` (m) the system
-        sets the PI radius range.
+        sets the PI radius range. Checked before any frame is read: a name or value the
+        detector refuses raises ValueError. ``glare_partners`` defaults to True here.
     pictures : bool
         Draw the overlay and residual pictures (only with ``out``).
     device : int, optional

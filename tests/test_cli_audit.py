@@ -110,3 +110,43 @@ def test_fit_records_and_reports_the_readers_complaint(tmp_path, capfd):
     assert any("frame blank: read: " in line and "invalid value offset" in line for line in err)
     (rec,) = json.loads((tmp_path / "o" / "run.json").read_text())["frames"]
     assert "invalid value offset" in rec["warnings"][0]
+
+
+@pytest.mark.parametrize("setting, value, words", [
+    ("threshold", 2.0, ["threshold", "[0, 1]"]),
+    ("min_radius_px", 1.0, ["min_radius_px", ">= 3"]),
+    ("research", "often", ["research", "often"]),
+    ("z_range_m", (2e-3,), ["z_range_m"]),
+])
+def test_bad_detection_setting_fails_before_any_frame(tmp_path, setting, value, words):
+    # a missing frame would fail at its read: the run must stop before it gets there
+    with pytest.raises(ValueError) as exc:
+        run_frames([tmp_path / "missing.tif"], SYSTEM, out=tmp_path / "out", workers=1,
+                   detection={setting: value})
+    assert all(w in str(exc.value) for w in words), str(exc.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_bad_detection_option_fails_before_any_frame(tmp_path, capsys, one_frame):
+    paths, _ = one_frame
+    out = tmp_path / "out"
+    assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--threshold", "2", "--out", str(out),
+                 "--workers", "1", *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "--threshold" in err and "[0, 1]" in err and "skipped bad frame" not in err
+    assert not (out / "frames").exists()
+
+
+def test_detection_may_turn_off_the_glare_partner_rule(tmp_path):
+    # the pipeline's own default (True) must not clash with the user's value
+    np.save(tmp_path / "blank.npy", np.zeros((64, 64)))
+    run = run_frames([tmp_path / "blank.npy"], SYSTEM, workers=1, detection={"glare_partners": False})
+    assert "no particle image found" in run.failed[0]["reason"]
+
+
+def test_good_detection_settings_pass(tmp_path):
+    run = run_frames([tmp_path / "missing.tif"], SYSTEM, workers=1,
+                     detection={"z_range_m": (2e-3, 3e-3), "threshold": 0.3, "size_spread": None})
+    assert run.info["settings"]["detection"]["threshold"] == 0.3
+    assert "read" in run.failed[0]["reason"]
+
