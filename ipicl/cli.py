@@ -4,8 +4,12 @@ Run ``ipicl --help`` or ``ipicl SUBCOMMAND --help``.
 """
 
 import argparse
+import contextlib
 import math
+import multiprocessing
+import signal
 import sys
+import threading
 import time
 from importlib import resources
 from pathlib import Path
@@ -511,6 +515,32 @@ A bad frame (unreadable, no particle image found, fit error) is reported and ski
 code is 0 when at least one frame was fitted, else 1."""
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill PID``, a batch system's time limit), taken as Ctrl-C is."""
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM ends a command as Ctrl-C does: the finished frames are merged into particles.csv
+    and run.json, and the worker processes are stopped. Python's default dies at once, leaving
+    no run.json and the spawned workers orphaned, idle for ever (they wait on a dead parent)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def stop(signum, frame):
+        # Ctrl-C reaches the workers through the terminal's process group; kill PID does not
+        for child in multiprocessing.active_children():
+            child.terminate()
+        raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def build_parser():
     """The ``ipicl`` argument parser (all subcommands)."""
     parser = argparse.ArgumentParser(
@@ -690,7 +720,7 @@ def main(argv=None):
     -------
     int
         Exit code: 0 success, 1 an error reported on stderr (or ``fit`` fitted no frame),
-        130 interrupted. Syntax errors and ``--help`` exit through ``SystemExit`` (argparse).
+        130 interrupted (Ctrl-C), 143 terminated (SIGTERM). Syntax errors and ``--help`` exit through ``SystemExit`` (argparse).
 
     Examples
     --------
@@ -707,14 +737,16 @@ def main(argv=None):
         parser.parse_args([*argv, "--help"])
         return 2
     try:
-        return args.func(args)
+        with _terminate_as_interrupt():
+            return args.func(args)
     except (ValueError, _cl.OpenCLUnavailable, OSError) as exc:
         print(f"ipicl {args.command}: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         hint = " (finished frames are kept: rerun with --resume)" if args.command == "fit" else ""
-        print(f"ipicl {args.command}: interrupted{hint}", file=sys.stderr)
-        return 130
+        how = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        print(f"ipicl {args.command}: {how}{hint}", file=sys.stderr)
+        return 143 if isinstance(exc, _Terminated) else 130
 
 
 if __name__ == "__main__":

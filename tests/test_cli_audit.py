@@ -150,3 +150,54 @@ def test_good_detection_settings_pass(tmp_path):
     assert run.info["settings"]["detection"]["threshold"] == 0.3
     assert "read" in run.failed[0]["reason"]
 
+
+
+def test_sigterm_ends_a_fit_as_ctrl_c_does(tmp_path, capsys, monkeypatch):
+    import os
+    import signal
+
+    import ipicl.pipeline
+
+    paths, _ = make_frames(tmp_path / "frames", 2)
+    real = ipicl.pipeline.fit_one_frame
+
+    def then_terminated(task):
+        if task["key"] == "f01":
+            os.kill(os.getpid(), signal.SIGTERM)  # `kill PID` while the second frame runs
+        return real(task)
+
+    monkeypatch.setattr(ipicl.pipeline, "fit_one_frame", then_terminated)
+    out = tmp_path / "out"
+    assert main(["fit", *map(str, paths), "--preset", "bubble_tank", "--boxes", str(paths[0].parent / "boxes"),
+                 "--out", str(out), "--workers", "1", "--no-pictures", *FAST]) == 143
+    assert "terminated (finished frames are kept: rerun with --resume)" in capsys.readouterr().err
+    info = json.loads((out / "run.json").read_text())
+    assert info["complete"] is False and [f["status"] for f in info["frames"]] == ["done", "pending"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_worker_processes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    paths, _ = make_frames(tmp_path / "frames", 4)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "ipicl", "fit", *map(str, paths), "--preset", "bubble_tank",
+                             "--boxes", str(paths[0].parent / "boxes"), "--out", str(out), "--workers", "2",
+                             "--no-pictures", "--quiet", *FAST], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list((out / "frames").glob("*.json")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert json.loads((out / "run.json").read_text())["complete"] is False
+    time.sleep(1)
+    alive = [c for c in children if os.path.exists(f"/proc/{c}") and
+             "Z" not in open(f"/proc/{c}/stat").read().split()[2]]
+    assert alive == []
