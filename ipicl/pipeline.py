@@ -654,6 +654,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         "settings": {"fit": dict(settings_record, box_reference=settings.get("box_reference", "brightest"))
                      if boxes is None else settings_record, "box_uncertainty_px": u, "sweeps": int(sweeps),
                      "detection": detection, "roll": roll,
+                     "pictures": {"drawn": bool(pictures and out is not None), "max_side": max_side},
                      "boxes": "detected" if boxes is None else (str(boxes) if isinstance(boxes, (str, Path))
                                                                 else "given per frame")},
         "execution": {"mode": mode, "workers": None if scheduler is not None else n_local,

@@ -201,3 +201,18 @@ def test_sigterm_stops_the_worker_processes(tmp_path):
     alive = [c for c in children if os.path.exists(f"/proc/{c}") and
              "Z" not in open(f"/proc/{c}/stat").read().split()[2]]
     assert alive == []
+
+
+def test_run_json_holds_what_docs_cli_md_lists(tmp_path, one_frame):
+    paths, _ = one_frame
+    out = tmp_path / "out"
+    assert main(["fit", str(paths[0]), "--preset", "bubble_tank", "--boxes", str(paths[0].parent / "boxes"),
+                 "--picture-size", "200", "--out", str(out), "--workers", "1", "--quiet", *FAST]) == 0
+    info = json.loads((out / "run.json").read_text())
+    assert set(info["settings"]) == {"fit", "box_uncertainty_px", "sweeps", "detection", "roll", "pictures", "boxes"}
+    assert info["settings"]["pictures"] == {"drawn": True, "max_side": 200}
+    assert {"mode", "workers", "cluster_workers", "scheduler", "host", "pid", "argv0"} == set(info["execution"])
+    (rec,) = info["frames"]
+    assert {"frame", "path", "status", "reason", "n_boxes", "n_particles", "particles_by_status", "seconds", "device",
+            "host", "pid", "warnings", "roll", "pictures", "fingerprint"} == set(rec)
+    assert rec["pictures"] == ["overlay", "residual"]
