@@ -445,6 +445,13 @@ def _boxes_specs(boxes, paths):
             return specs
         if not p.is_file():
             raise ValueError(f"boxes: {p} is neither a box file nor a folder of them")
+        # one file for every frame: a bad one would fail each frame in turn, after reading it
+        try:
+            found = _read_boxes(p)
+        except ValueError as exc:
+            raise ValueError(f"boxes: {exc}") from None
+        if not found:
+            raise ValueError(f"boxes: {p} holds no box")
         return [str(p)] * len(paths)
     boxes = list(boxes)
     if len(boxes) != len(paths):

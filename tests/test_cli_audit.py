@@ -216,3 +216,11 @@ def test_run_json_holds_what_docs_cli_md_lists(tmp_path, one_frame):
     assert {"frame", "path", "status", "reason", "n_boxes", "n_particles", "particles_by_status", "seconds", "device",
             "host", "pid", "warnings", "roll", "pictures", "fingerprint"} == set(rec)
     assert rec["pictures"] == ["overlay", "residual"]
+
+
+@pytest.mark.parametrize("text, words", [("a,b\n1,2\n", "header must hold"), ("x_px,y_px,d_px\n", "holds no box")])
+def test_one_bad_box_file_for_every_frame_fails_before_any_frame(tmp_path, text, words):
+    (tmp_path / "boxes.csv").write_text(text)
+    with pytest.raises(ValueError, match=f"boxes: .*{words}"):
+        run_frames([tmp_path / "missing.tif"], SYSTEM, boxes=tmp_path / "boxes.csv", out=tmp_path / "out", workers=1)
+    assert not (tmp_path / "out").exists()
