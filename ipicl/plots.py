@@ -130,12 +130,15 @@ def overlay(image, boxes=(), circles=None, labels=None, status=None, centres=Non
         Particle centres (column, row; pixels), marked with a cross where they differ from the
         circle's centre (see :func:`pi_circles`).
     max_side : int or None
-        Longest side of the picture (pixels): larger frames are scaled down; None keeps the size.
-        Frames under 480 pixels are enlarged by a whole factor to at least that (for the labels).
+        Longest side of the frame in the picture (pixels): larger frames are scaled down; None
+        keeps the size. Frames under 480 pixels are enlarged by a whole factor to at least that
+        (for the labels).
 
     Returns
     -------
-    ndarray of shape (M', N', 3), uint8
+    ndarray of shape (M' + h, N', 3), uint8
+        The frame scaled to (M', N') (a frame pixel (col, row) at (col, row) times the scale),
+        above a strip of height h (the font's size plus 8 pixels) with the colour legend.
 
     Examples
     --------
@@ -144,7 +147,7 @@ def overlay(image, boxes=(), circles=None, labels=None, status=None, centres=Non
     >>> rgb = overlay(np.random.default_rng(0).random((100, 120)), [Box(50, 40, 30)],
     ...               circles=np.array([[50.5, 40.2, 31.0]]), labels=["80um 4.0mm"], status=["ok"])
     >>> rgb.shape, rgb.dtype
-    ((400, 480, 3), dtype('uint8'))
+    ((422, 480, 3), dtype('uint8'))
     """
     from PIL import ImageDraw
 
@@ -158,16 +161,24 @@ def overlay(image, boxes=(), circles=None, labels=None, status=None, centres=Non
     if len(labels) != k or len(status) != k:
         raise ValueError(f"labels and status must have one entry per circle ({k}), "
                          f"got {len(labels)} and {len(status)}")
+    from PIL import Image
+
     scale = _scale_for(img.shape, max_side)
     g = _grey(img)
-    im = _resized(np.stack([g] * 3, axis=-1), scale)
+    frame = _resized(np.stack([g] * 3, axis=-1), scale)
+    font_px = max(10, round(14 * min(scale, 1.0)))
+    font = _font(font_px)
+    # the legend gets a strip of its own below the frame: drawn on the frame it hid the labels
+    # of the particles in its top-left corner; below, the frame's pixels keep their coordinates
+    strip = font_px + 8
+    im = Image.new("RGB", (frame.width, frame.height + strip), (0, 0, 0))
+    im.paste(frame, (0, 0))
     draw = ImageDraw.Draw(im)
     width = max(1, round(2 * scale))
     for b in boxes:
         r = 0.5 * b.d_px * scale
         x, y = b.x_px * scale, b.y_px * scale
         draw.rectangle([x - r, y - r, x + r, y + r], outline=_BOX_COLOUR, width=1)
-    font = _font(max(10, round(14 * min(scale, 1.0))))
     centres = circles[:, :2] if centres is None else np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     if len(centres) != k:
         raise ValueError(f"centres must have one row per circle ({k}), got {len(centres)}")
@@ -182,13 +193,15 @@ def overlay(image, boxes=(), circles=None, labels=None, status=None, centres=Non
             draw.line([cx - arm, cy, cx + arm, cy], fill=colour, width=width)
             draw.line([cx, cy - arm, cx, cy + arm], fill=colour, width=width)
         if text:
-            draw.text((x + 0.72 * r, y - 0.72 * r), text, fill=colour, font=font, anchor="lb",
+            # kept on the frame: a particle at its top or right edge would lose its label
+            tx = min(x + 0.72 * r, frame.width - draw.textlength(text, font=font) - 2)
+            draw.text((max(2, tx), max(font_px + 2, y - 0.72 * r)), text, fill=colour, font=font, anchor="lb",
                       stroke_width=1, stroke_fill=(0, 0, 0))
     x0 = 4
     for name, colour in STATUS_COLOURS.items():
-        draw.text((x0, 4), name, fill=colour, font=font, stroke_width=1, stroke_fill=(0, 0, 0))
+        draw.text((x0, frame.height + 4), name, fill=colour, font=font, stroke_width=1, stroke_fill=(0, 0, 0))
         x0 += draw.textlength(name + "  ", font=font)
-    draw.text((x0, 4), "box", fill=_BOX_COLOUR, font=font, stroke_width=1, stroke_fill=(0, 0, 0))
+    draw.text((x0, frame.height + 4), "box", fill=_BOX_COLOUR, font=font, stroke_width=1, stroke_fill=(0, 0, 0))
     return np.asarray(im)
 
 

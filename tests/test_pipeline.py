@@ -143,7 +143,9 @@ def test_overlay_and_residual_pictures():
     img = np.random.default_rng(0).random((300, 900))
     rgb = overlay(img, [Box(100, 100, 40)], np.array([[100, 100, 42.0], [400, 150, 30.0]]), ["a", "b"],
                   ["ok", "poor_fit"], max_side=450)
-    assert rgb.shape == (150, 450, 3) and rgb.dtype == np.uint8
+    # the frame scaled to 450 px wide, over an 18 px legend strip (10 px font + 8)
+    assert rgb.shape == (150 + 18, 450, 3) and rgb.dtype == np.uint8
+    assert rgb[150:].mean() < rgb[:150].mean()  # black but for the legend's letters
     assert residual_panels(img, img, max_side=600).shape[1] <= 600
     with pytest.raises(ValueError, match="labels and status"):
         overlay(img, circles=np.zeros((2, 3)), labels=["one"])
