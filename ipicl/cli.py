@@ -423,6 +423,8 @@ def cmd_fit(args):
     for f in run.failed:
         print(f"ipicl fit: skipped bad frame {f['path']}: {f['reason']}", file=sys.stderr)
     for rec in run.frames:
+        if rec["status"] == "skipped":
+            continue  # a resumed frame's warnings were reported by the run that fitted it
         for text in rec.get("warnings") or ():
             print(f"ipicl fit: frame {rec['frame']}: {text}", file=sys.stderr)
     if not args.quiet:

@@ -389,8 +389,7 @@ def _check_detection(detection, system, labels=None):
     from .detect import _radius_range, detect
 
     # the roll is the run's own setting (run_frames roll), given to the detector from there
-    params = inspect.signature(detect).parameters
-    allowed = [p for p in params if p not in ("image", "system", "roll")]
+    allowed = [p for p in inspect.signature(detect).parameters if p not in ("image", "system", "roll")]
     unknown = sorted(set(detection) - set(allowed))
     if unknown:
         raise ValueError(f"detection: unknown setting(s) {unknown}; allowed: {allowed}")
@@ -611,7 +610,7 @@ def run_frames(paths, system, *, boxes=None, workers=None, scheduler=None, out=N
         from .plots import SMALLEST_SIDE_PX
 
         # checked here, not where each frame's pictures are drawn after its fit
-        if not (int(max_side) == max_side and max_side >= SMALLEST_SIDE_PX):
+        if not (isinstance(max_side, (int, np.integer)) and max_side >= SMALLEST_SIDE_PX):
             raise ValueError(f"max_side must be an integer >= {SMALLEST_SIDE_PX} pixels or None, got {max_side!r}")
     if roll is not None and not (isinstance(roll, str) and roll == "auto"):
         from .frames_io import _check_angle
