@@ -64,6 +64,8 @@ COLUMNS = (
     ("mismatch_total", float, "P_pos + P_dia"),
     ("mismatch_residual", float, "1 - R^2 of the fitted image with interference on the snippet"),
     ("significance", float, "noise sigma by which the particle stands out of its snippet (< 5: low_signal)"),
+    ("structure", float, "residual's neighbour correlation in white-noise standard errors (about 1 where the "
+                          "model explains the snippet; above about 5 something unmodelled, see docs/fitting.md)"),
     ("u_x", float, "uncertainty of x (m), at most (upper - lower) / sqrt(12) of its search interval"),
     ("u_y", float, "uncertainty of y (m)"),
     ("u_z", float, "uncertainty of z (m)"),
@@ -153,6 +155,7 @@ def _rows(key, system, shape, boxes, res):
             "mismatch_total": float(m.get("total", np.nan)),
             "mismatch_residual": float(m.get("residual", np.nan)),
             "significance": float(m.get("significance", np.nan)),
+            "structure": float(m.get("structure", np.nan)),
             **{f"u_{k}": float(res.uncertainty[k][i]) for k in "xyzd"},
             "amplitude": float(res.amplitude[i]),
             "cluster": cluster_of[i][0], "cluster_size": cluster_of[i][1],
