@@ -26,7 +26,7 @@ import numpy as np
 from .._parallel import one_blas_thread
 from . import _validate
 from .debye import _remove_diffraction, debye_coefficients
-from .geometric import _family_columns, _go_amplitudes, _traced, go_amplitudes, trace_rays
+from .geometric import _families, _family_columns, _go_amplitudes, _traced, go_amplitudes, trace_rays
 from .mie import amplitude_sums
 
 __all__ = ["GlarePoints", "glare_points", "emitter_table", "clear_cache", "order_corrections"]
@@ -36,6 +36,11 @@ _WINDOW_MAX = 0.1
 _WINDOW_SAMPLES = 33
 _LOG_X_STEP = math.log(2.0) / 8.0
 _THETA_GRID = np.linspace(0.0, math.pi, 181)
+# Next to an edge of a ray family (the critical angle, grazing refraction, a rainbow) GO -> 0 and
+# C_p grows without bound within a degree: there the 1 deg grid interpolates C_p wrongly by up to
+# an order of magnitude, so a finer grid covers +-_EDGE_ZONE around each edge.
+_EDGE_ZONE = math.radians(3.0)
+_EDGE_STEP = math.radians(0.05)
 
 
 @dataclass(frozen=True)
@@ -208,12 +213,14 @@ def glare_points(system, d, theta=None, orders=(0, 1, 2)):
 
 
 class _CorrectionTable:
-    """C_p on a global grid ln x = j * _LOG_X_STEP times _THETA_GRID, grown on demand."""
+    """C_p on a global grid ln x = j * _LOG_X_STEP times an even grid of angles (radians, by
+    default _THETA_GRID), grown on demand."""
 
-    def __init__(self, m, pol, orders):
+    def __init__(self, m, pol, orders, theta_grid=_THETA_GRID):
         self.m = m
         self.pol = pol
         self.orders = orders
+        self.theta_grid = theta_grid
         self.j0 = 0
         self.values = np.empty((0, len(orders), _THETA_GRID.size))
 
@@ -224,8 +231,8 @@ class _CorrectionTable:
         return np.stack([self._row(j) for j in range(j_lo, j_hi)])
 
     def _row(self, j):
-        c = order_corrections(self.m, math.exp(j * _LOG_X_STEP), _THETA_GRID, self.orders, self.pol)
-        idx = np.arange(_THETA_GRID.size)
+        c = order_corrections(self.m, math.exp(j * _LOG_X_STEP), self.theta_grid, self.orders, self.pol)
+        idx = np.arange(self.theta_grid.size)
         for row in c:
             # Undefined where the order has no ray nearby: hold the nearest defined value so that
             # interpolation next to the edge of existence is not pulled towards zero.
@@ -257,8 +264,9 @@ class _CorrectionTable:
         # np.minimum/np.maximum: np.clip's wrapper costs more than the lookup on one particle
         i = np.minimum(np.maximum(np.floor(u).astype(int), 0), self.values.shape[0] - 2)
         fu = (u - i)[:, None]
-        v = theta / (_THETA_GRID[1] - _THETA_GRID[0])
-        j = np.minimum(np.maximum(np.floor(v).astype(int), 0), _THETA_GRID.size - 2)
+        grid = self.theta_grid
+        v = (theta - grid[0]) / (grid[1] - grid[0])
+        j = np.minimum(np.maximum(np.floor(v).astype(int), 0), grid.size - 2)
         fv = (v - j)[:, None]
         val = self.values
         lower = val[i, :, j] * (1.0 - fv) + val[i, :, j + 1] * fv
@@ -306,7 +314,8 @@ def emitter_table(system, d, theta, orders=(0, 1, 2), threshold=1e-3):
     Positions and phases come from the exact GO formulas for each particle; the Debye magnitude
     correction C_p is interpolated bilinearly in (ln x, theta) from a table cached per
     (relative_index, polarisation, orders) and grown lazily to cover the requested sizes
-    (grid: 8 points per octave of x, 1 degree in theta).
+    (grid: 8 points per octave of x, 1 degree in theta, 0.05 degree within 3 degrees of an edge
+    of a ray family: the critical angle, grazing refraction, a rainbow).
 
     Parameters
     ----------
@@ -379,13 +388,30 @@ def _order_rows(m, orders):
     return rows
 
 
+def _edge_tables(m, pol, orders):
+    """Fine correction tables around every edge of the families' angle ranges inside (0, pi)."""
+    edges = sorted({t for fam in _families(m, orders) for t in fam.theta_range if 0.0 < t < math.pi})
+    tables = []
+    for edge in edges:
+        lo, hi = max(0.0, edge - _EDGE_ZONE), min(math.pi, edge + _EDGE_ZONE)
+        grid = np.linspace(lo, hi, int(math.ceil((hi - lo) / _EDGE_STEP)) + 1)
+        tables.append(_CorrectionTable(m, pol, orders, grid))
+    return tables
+
+
 def _emitter_table(m, pol, orders, threshold, x, theta):
     key = (m, pol, orders)
     table = _TABLES.get(key)
     if table is None:
-        table = _TABLES[key] = _CorrectionTable(m, pol, orders)
-    table.ensure(float(x.min()), float(x.max()))
-    corr = table.lookup(x, theta)
+        table = _TABLES[key] = (_CorrectionTable(m, pol, orders), _edge_tables(m, pol, orders))
+    coarse, fine = table
+    coarse.ensure(float(x.min()), float(x.max()))
+    corr = coarse.lookup(x, theta)
+    for edge in fine:
+        near = (theta >= edge.theta_grid[0]) & (theta <= edge.theta_grid[-1])
+        if near.any():
+            edge.ensure(float(x[near].min()), float(x[near].max()))
+            corr[:, near] = edge.lookup(x[near], theta[near])
     rays = _traced(m, theta, orders)
     go = _go_amplitudes(m, x[None, :], rays, pol, *_family_columns(m, orders)[1:])
     amp = go * corr[_order_rows(m, orders)]
