@@ -222,7 +222,7 @@ class _CorrectionTable:
         self.orders = orders
         self.theta_grid = theta_grid
         self.j0 = 0
-        self.values = np.empty((0, len(orders), _THETA_GRID.size))
+        self.values = np.empty((0, len(orders), theta_grid.size))
 
     @one_blas_thread
     def _rows(self, j_lo, j_hi):
