@@ -206,9 +206,9 @@ def cmd_system_show(args):
     print()
     for label, value, unit in system.describe():
         print(f"{label:>40s}: {value:10.4g} {unit}")
-    for z in (1e-3, 4e-3, 8e-3):
+    for z in (1e-3, 4e-3, 8e-3, *system.depths_of_pi_sizes()):
         try:
-            print(f"{'aliasing-free up to d at z = %g mm' % (z * 1e3):>40s}: {aliasing_limit(system, z=z) * 1e6:10.4g} um")
+            print(f"{'aliasing-free up to d at z = %.4g mm' % (z * 1e3):>40s}: {aliasing_limit(system, z=z) * 1e6:10.4g} um")
         except ValueError as exc:
             print(f"{'aliasing limit':>40s}: {exc}")
             break

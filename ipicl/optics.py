@@ -626,7 +626,42 @@ class OpticalSystem:
         for z in (1e-3, 4e-3, 8e-3):
             rows.append((f"d_PI at z = {z * 1e3:g} mm", self.d_pi(z) / self.pixel_pitch, "px"))
             rows.append((f"dz per px of d_PI at z = {z * 1e3:g} mm", self.dz_per_pixel(z) * 1e6, "um"))
+        # set-ups differ by orders of magnitude in depth (a far camera's PIs of 60 px lie 26 mm from
+        # focus): the depths of given PI sizes say where this one's particles are
+        for z in self.depths_of_pi_sizes():
+            n = self.d_pi(z) / self.pixel_pitch
+            rows.append((f"z where d_PI = {n:.0f} px", z * 1e3, "mm"))
+            rows.append((f"dz per px of d_PI at {n:.0f} px", self.dz_per_pixel(z) * 1e6, "um"))
         return rows
+
+    def depths_of_pi_sizes(self, sizes_px=(16, 64, 256)):
+        """Depths beyond focus (m) where the PI is ``sizes_px`` pixels across, for those this system
+        reaches (an astigmatic system: only sizes beyond both foci).
+
+        Parameters
+        ----------
+        sizes_px : sequence of float
+            PI diameters (pixels).
+
+        Returns
+        -------
+        list of float
+            z (m), one per reachable size, in the order given.
+
+        Examples
+        --------
+        >>> from ipicl import presets
+        >>> s = presets.bubble_tank()
+        >>> [round(s.d_pi(z) / s.pixel_pitch) for z in s.depths_of_pi_sizes()]
+        [16, 64, 256]
+        """
+        out = []
+        for n in sizes_px:
+            try:
+                out.append(float(self.z_from_d_pi(n * self.pixel_pitch)))
+            except ValueError:
+                continue  # larger than any depth gives, or between an astigmatic system's foci
+        return out
 
 
 def _pixel_pair(value):

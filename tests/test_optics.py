@@ -1,5 +1,6 @@
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,3 +192,16 @@ def test_paraxial_closed_form_matches_matrices(system):
     assert np.allclose(btx, system.b_tot(z, "x"), rtol=1e-12, atol=1e-18)
     assert np.allclose(bty, system.b_tot(z, "y"), rtol=1e-12, atol=1e-18)
     assert np.allclose(system.m1(z, "x")[..., 0, 0], 1.0, rtol=0, atol=1e-15)
+
+
+def test_depths_of_pi_sizes_give_those_sizes_and_skip_the_unreachable():
+    from ipicl.systemfile import load_system
+
+    root = Path(__file__).resolve().parents[1]
+    for s in (presets.bubble_tank(), load_system(root / "ipicl" / "data" / "systems" / "fj_ipi.toml")):
+        zs = s.depths_of_pi_sizes((16, 64, 1e7))
+        assert len(zs) == 2 and zs[0] < zs[1]
+        assert np.allclose([s.d_pi(z) / s.pixel_pitch for z in zs], [16, 64], rtol=1e-9)
+    # the far fj_ipi camera's PIs of 64 px lie tens of mm from focus, which `system show` now names
+    rows = dict((label, value) for label, value, _ in s.describe())
+    assert 20 < rows["z where d_PI = 64 px"] < 40
