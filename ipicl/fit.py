@@ -222,18 +222,15 @@ class FitSettings:
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         for name, low in (("grid_steps", 1), ("grid_candidates", 1), ("direct_evals", 1), ("stage1_evals", 1),
                           ("stage2_evals", 1), ("polish_evals", 1), ("ensemble", 0), ("pad", 1), ("seed", 0)):
-            value = getattr(self, name)
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) \
-                    or not np.isfinite(value) or value != int(value) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+            if not _integer(getattr(self, name), low):
+                raise ValueError(f"{name} must be an integer >= {low}, got {getattr(self, name)!r}")
         if self.terms not in (10, 15) or isinstance(self.terms, (bool, np.bool_)):
             raise ValueError(f"terms must be 10 or 15 (aperture expansion), got {self.terms!r}")
         if self.precision not in ("single", "double"):
             raise ValueError(f"precision must be 'single' or 'double', got {self.precision!r}")
         if not (self.backend is None or isinstance(self.backend, str) and self.backend in ("numpy", "opencl")):
             raise ValueError(f"backend must be 'numpy', 'opencl' or None, got {self.backend!r}")
-        if isinstance(self.xtol, (bool, np.bool_)) or not isinstance(self.xtol, numbers.Real) \
-                or not 0 < self.xtol < 1:
+        if not (_real(self.xtol) and 0 < self.xtol < 1):
             raise ValueError(f"xtol must be in (0, 1) (relative step of the local searches), got {self.xtol!r}")
         if self.local_algorithm not in LOCAL_ALGORITHMS:
             raise ValueError(f"local_algorithm must be one of {LOCAL_ALGORITHMS}, got {self.local_algorithm!r}")
@@ -252,7 +249,7 @@ class FitSettings:
             raise ValueError(f"estimate must be 'mean' or 'map', got {self.estimate!r}")
         if not (_real(self.branch_dchi2) and 0 <= self.branch_dchi2 <= 100):
             raise ValueError(f"branch_dchi2 must be in [0, 100] (chi-square), got {self.branch_dchi2!r}")
-        if not (_real(self.branches) and int(self.branches) == self.branches and 0 <= self.branches <= 20):
+        if not (_integer(self.branches, 0) and self.branches <= 20):
             raise ValueError(f"branches must be an integer in [0, 20], got {self.branches!r}")
         if self.global_search not in ("grid", "direct"):
             raise ValueError(f"global_search must be 'grid' or 'direct', got {self.global_search!r}")
@@ -270,6 +267,11 @@ class FitSettings:
 def _real(value):
     """Whether ``value`` is a finite real number (not a bool, not a string)."""
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and bool(np.isfinite(value))
+
+
+def _integer(value, low):
+    """Whether ``value`` is a whole real number (not a bool, not a string) >= ``low``."""
+    return _real(value) and value == int(value) and value >= low
 
 
 def _real_pair(value):

@@ -44,7 +44,7 @@ from .box import Box
 from ._noise import difference_noise, quantisation_step
 from ._parallel import one_blas_thread, process_pool
 from .fit import (FitSettings, ParticleFit, _Problem, _check_image, _difference_steps, _finish, _fringe_period,
-                  _box_uncertainty, _check_number, _check_system, _gauss_newton_covariance, _real, _solve,
+                  _box_uncertainty, _check_number, _check_system, _gauss_newton_covariance, _integer, _solve,
                   _within_bounds, piston_phase, snippet_window)
 from .render import abs2, footprints, render, render_each
 from .scene import Emitters, Particles
@@ -1049,7 +1049,7 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                          f"{type(next(b for b in boxes if not isinstance(b, Box))).__name__}")
     u = _box_uncertainty(box_uncertainty_px, boxes)
     for name, value, low in (("sweeps", sweeps, 1), ("joint_max", joint_max, 0), ("workers", workers, 1)):
-        if not (_real(value) and int(value) == value and value >= low):
+        if not _integer(value, low):
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if not isinstance(split, (bool, np.bool_)):
         raise ValueError(f"split must be True or False, got {split!r}")

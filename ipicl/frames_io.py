@@ -20,6 +20,7 @@ __all__ = ["read_frame", "FrameWarning", "frame_paths", "derotate", "derotated_p
 #: File name endings taken as frames when a folder is given (case-insensitive).
 FRAME_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".npy")
 
+
 class FrameWarning(UserWarning):
     """A frame was read, but its reader reported a problem with the file (e.g. a bad TIFF tag)."""
 
