@@ -54,7 +54,7 @@ from ._noise import difference_noise, quantisation_step
 from .box import Box
 from .frames_io import _check_angle
 
-__all__ = ["detect", "fringe_roll", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
+__all__ = ["detect", "check_settings", "fringe_roll", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
 
 # Defaults: see docs/detection.md for the reasoning behind each value.
 DEFAULT_MIN_RADIUS_PX = 8.0
@@ -420,6 +420,58 @@ def _parabola_offset(fm, f0, fp):
     return float(np.clip(0.5 * (fm - fp) / den, -0.5, 0.5))
 
 
+def check_settings(system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
+                   threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
+                   min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE,
+                   false_rate=DEFAULT_FALSE_RATE, research=DEFAULT_RESEARCH, roll=0.0, glare_partners=None):
+    """:func:`detect`'s settings, checked as it checks them, without a frame: a batch can refuse
+    a bad one before its first frame.
+
+    Parameters
+    ----------
+    system, min_radius_px, max_radius_px, z_range_m, threshold, size_spread, min_separation, edge_tolerance, false_rate, research, roll, glare_partners
+        As in :func:`detect` (radii in pixels, depths in metres, roll in radians or ``"auto"``).
+
+    Returns
+    -------
+    dict
+        ``radius_range`` (smallest and largest PI radius searched, pixels, before the frame's
+        size caps it) and the other settings by name, as :func:`detect` uses them.
+
+    Raises
+    ------
+    ValueError
+        For a value out of its range, naming the setting and the range.
+
+    Examples
+    --------
+    >>> from ipicl.detect import check_settings
+    >>> check_settings(min_radius_px=10, max_radius_px=30)["radius_range"]
+    (10.0, 30.0)
+    >>> check_settings(threshold=2.0)
+    Traceback (most recent call last):
+    ...
+    ValueError: threshold must be in [0, 1], got 2.0
+    """
+    radius_range = tuple(float(v) for v in _radius_range(system, min_radius_px, max_radius_px, z_range_m))
+    threshold = _check_fraction("threshold", threshold, 0.0, 1.0)
+    if size_spread is not None:
+        size_spread = _check_fraction("size_spread", size_spread, 0.05, 10.0)
+    min_separation = _check_fraction("min_separation", min_separation, 0.05, 2.0)
+    edge_tolerance = _check_fraction("edge_tolerance", edge_tolerance, 0.0, 2.0)
+    if false_rate is not None:
+        false_rate = _check_fraction("false_rate", false_rate, 0.01, 1.0)
+    if research is not None:
+        research = _check_fraction("research", research, 0.1, 1.0)
+    if not (isinstance(roll, str) and roll == "auto"):
+        roll = _check_angle(roll, "roll")
+    if glare_partners not in (None, True, False):
+        raise ValueError(f"glare_partners must be None, True or False, got {glare_partners!r}")
+    return dict(radius_range=radius_range, threshold=threshold, size_spread=size_spread,
+                min_separation=min_separation, edge_tolerance=edge_tolerance, false_rate=false_rate,
+                research=research, roll=roll, glare_partners=glare_partners)
+
+
 def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_range_m=None,
            threshold=DEFAULT_THRESHOLD, size_spread=DEFAULT_SIZE_SPREAD,
            min_separation=DEFAULT_MIN_SEPARATION, edge_tolerance=DEFAULT_EDGE_TOLERANCE,
@@ -514,20 +566,14 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     (90, 70, True)
     """
     img = _check_image(image)
-    lo, hi = _radius_range(system, min_radius_px, max_radius_px, z_range_m)
-    threshold = _check_fraction("threshold", threshold, 0.0, 1.0)
-    min_separation = _check_fraction("min_separation", min_separation, 0.05, 2.0)
-    edge_tolerance = _check_fraction("edge_tolerance", edge_tolerance, 0.0, 2.0)
-    if size_spread is not None:
-        size_spread = _check_fraction("size_spread", size_spread, 0.05, 10.0)
-    if false_rate is not None:
-        false_rate = _check_fraction("false_rate", false_rate, 0.01, 1.0)
-    if research is not None:
-        research = _check_fraction("research", research, 0.1, 1.0)
-    if not (isinstance(roll, str) and roll == "auto"):
-        roll = _check_angle(roll, "roll")
-    if glare_partners not in (None, True, False):
-        raise ValueError(f"glare_partners must be None, True or False, got {glare_partners!r}")
+    cfg = check_settings(system, min_radius_px=min_radius_px, max_radius_px=max_radius_px, z_range_m=z_range_m,
+                         threshold=threshold, size_spread=size_spread, min_separation=min_separation,
+                         edge_tolerance=edge_tolerance, false_rate=false_rate, research=research, roll=roll,
+                         glare_partners=glare_partners)
+    lo, hi = cfg["radius_range"]
+    threshold, size_spread, min_separation, edge_tolerance, false_rate, research, roll = (
+        cfg[k] for k in ("threshold", "size_spread", "min_separation", "edge_tolerance", "false_rate", "research",
+                         "roll"))
     # a disc of radius r centred in the frame reaches r - m / 2 beyond it (m its smaller side):
     # larger radii than m / (2 (1 - edge_tolerance)) are dropped whatever they score, and each
     # radius searched costs a correlation of the whole frame

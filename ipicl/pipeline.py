@@ -389,7 +389,7 @@ def _check_detection(detection, system, labels=None):
         For an unknown setting (naming the allowed ones) or a value the detector refuses (naming
         the setting, its type as documented and the detector's reason, which gives the range).
     """
-    from .detect import _radius_range, detect
+    from .detect import check_settings, detect
 
     # the roll is the run's own setting (run_frames roll), given to the detector from there
     allowed = [p for p in inspect.signature(detect).parameters if p not in ("image", "system", "roll")]
@@ -407,16 +407,13 @@ def _check_detection(detection, system, labels=None):
     radii = ("min_radius_px", "max_radius_px", "z_range_m")
     if any(k in detection for k in radii):
         try:
-            _radius_range(system if "z_range_m" in detection else None,
-                          *(detection.get(k) for k in radii))
+            check_settings(system if "z_range_m" in detection else None,
+                           **{k: detection[k] for k in radii if k in detection})
         except Exception as exc:  # a malformed value raises whatever its use raises: all mean "refused"
             raise refused(radii, exc) from None
-    # each other setting on a flat probe frame: detect checks its settings before it looks at the
-    # frame, and finds nothing on a flat one (radius 3 px: the smallest, kept on any 8 x 8 frame)
-    probe = np.zeros((8, 8))
     for key in sorted(set(detection) - set(radii)):
         try:
-            detect(probe, None, min_radius_px=3.0, max_radius_px=3.0, **{key: detection[key]})
+            check_settings(None, **{key: detection[key]})
         except Exception as exc:
             raise refused([key], exc) from None
     return dict(detection)
