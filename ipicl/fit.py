@@ -373,11 +373,8 @@ def _d_px_limits(system, side=1):
     """PI diameters (pixels) that depths on one side of focus give: the open interval a box's
     ``d_px`` must lie in.
 
-    Beyond focus the PI grows towards ``D_a |M|`` as z goes to infinity; in front of focus it
-    is largest at the medium's wall (``z = -focal_depth``). An astigmatic system's mean PI
-    diameter does not fix z between its x and y foci, so its smallest is that at the farther
-    focus on the side (``OpticalSystem.z_from_d_pi``). Both ends are pulled in by a relative
-    ``1e-6`` so that every diameter inside maps to a depth.
+    ``OpticalSystem.d_pi_range``, both ends pulled in by a relative ``1e-6`` so that every
+    diameter inside maps to a depth.
 
     Parameters
     ----------
@@ -396,16 +393,8 @@ def _d_px_limits(system, side=1):
     >>> [round(v) for v in _d_px_limits(presets.bubble_tank())]
     [0, 4140]
     """
-    pitch = system.pixel_pitch
-    if side == 1:
-        high = system.aperture_diameter * abs(system.magnification)
-    else:
-        high = system.d_pi(-system.focal_depth * (1 - 1e-12))
-    low = 0.0
-    if system.astigmatic:
-        foci = system._axis_foci()
-        low = system.d_pi(max(0.0, *foci) if side == 1 else min(0.0, *foci))
-    return low * (1 + _D_PX_MARGIN) / pitch, high * (1 - _D_PX_MARGIN) / pitch
+    low, high = system.d_pi_range(side)
+    return low * (1 + _D_PX_MARGIN) / system.pixel_pitch, high * (1 - _D_PX_MARGIN) / system.pixel_pitch
 
 
 def piston_phase(system, x, z):

@@ -451,20 +451,17 @@ class OpticalSystem:
             raise ValueError("d_pi must be finite and >= 0 (metres on the sensor)")
         if d.size == 0:
             return d.copy()
-        # d_pi is single-valued beyond (in front of) both foci; an astigmatic system's mean
-        # diameter between its x and y foci hardly changes with z, so it cannot give z there
-        z_edge = 0.0
-        if self.astigmatic:
+        z_edge = self._focus_edge(side)
+        d_min, d_max = self.d_pi_range(side)
+        if self.astigmatic and np.any(d <= d_min * (1 + 1e-9)):
             foci = self._axis_foci()
-            z_edge = max(0.0, *foci) if side == 1 else min(0.0, *foci)
-            if np.any(d <= self.d_pi(z_edge) * (1 + 1e-9)):
-                raise ValueError(
-                    f"d_pi must be > {self.d_pi(z_edge)!r} m on side={side} of this astigmatic system: between "
-                    f"its x and y foci (z = {foci[0]!r} and {foci[1]!r} m) the mean PI diameter does not fix "
-                    f"z, got min {float(d.min())!r}")
+            raise ValueError(
+                f"d_pi must be > {d_min!r} m on side={side} of this astigmatic system: between "
+                f"its x and y foci (z = {foci[0]!r} and {foci[1]!r} m) the mean PI diameter does not fix "
+                f"z, got min {float(d.min())!r}")
         if side == 1:
             # d_pi grows towards D_a * s / b_f as z -> infinity; bisection on the monotone branch
-            d_max = self.aperture_diameter * self.sensor_distance / self._b_focus * (1 - 1e-9)
+            d_max = d_max * (1 - 1e-9)
             if np.any(d >= d_max):
                 raise ValueError(f"d_pi must be < {d_max!r} m beyond focus (side=1), got max {d.max()!r}")
             lo = np.full_like(d, z_edge)
@@ -472,9 +469,8 @@ class OpticalSystem:
             while np.any(self.d_pi(hi) < d):
                 hi = np.where(self.d_pi(hi) < d, z_edge + 4 * (hi - z_edge), hi)
         else:
-            lo = np.full_like(d, -self.focal_depth * (1 - 1e-12))
+            lo = np.full_like(d, _FRONT_WALL * -self.focal_depth)
             hi = np.full_like(d, z_edge)
-            d_max = self.d_pi(lo[()] if lo.ndim == 0 else lo.min())
             if np.any(d > d_max):
                 raise ValueError(f"d_pi must be <= {float(d_max)!r} m in front of focus (side=-1)")
         for _ in range(200):
@@ -488,6 +484,46 @@ class OpticalSystem:
                 break
         out = 0.5 * (lo + hi)
         return float(out) if out.ndim == 0 else out
+
+    def _focus_edge(self, side):
+        """Depth (m) from which d_pi is single-valued on ``side``: 0, or for an astigmatic system
+        its farther axis focus on that side (between its x and y foci the mean diameter hardly
+        changes with z, so it cannot give z there)."""
+        if not self.astigmatic:
+            return 0.0
+        foci = self._axis_foci()
+        return max(0.0, *foci) if side == 1 else min(0.0, *foci)
+
+    def d_pi_range(self, side=1):
+        """PI diameters (m) that :meth:`z_from_d_pi` turns into depths on one side of focus.
+
+        Parameters
+        ----------
+        side : {1, -1}
+            1: beyond the focal plane (z > 0); -1: in front of it (z < 0).
+
+        Returns
+        -------
+        (float, float)
+            Lowest and highest PI diameter on the sensor (m): from 0 (an astigmatic system: its
+            diameter at the farther axis focus on that side, excluded) to ``D_a s / b_f``, which
+            the PI approaches as z grows (excluded), or in front of focus to the PI of a particle
+            at the medium's wall.
+
+        Examples
+        --------
+        >>> from ipicl import presets
+        >>> s = presets.bubble_tank()
+        >>> low, high = s.d_pi_range()
+        >>> low, round(high / s.pixel_pitch, 1)
+        (0.0, 4139.5)
+        """
+        if side not in (1, -1):
+            raise ValueError(f"side must be 1 (z > 0) or -1 (z < 0), got {side!r}")
+        low = self.d_pi(self._focus_edge(side)) if self.astigmatic else 0.0
+        if side == 1:
+            return low, self.aperture_diameter * self.sensor_distance / self._b_focus
+        return low, self.d_pi(_FRONT_WALL * -self.focal_depth)
 
     def _axis_foci(self):
         """Depths (m) where the x and the y PI diameters vanish, ``B_tot = 0`` per axis: with
@@ -662,6 +698,11 @@ class OpticalSystem:
             except ValueError:
                 continue  # larger than any depth gives, or between an astigmatic system's foci
         return out
+
+
+#: Fraction of the focal depth at which the front of the medium (its wall) is taken: the depth
+#: just inside it, where the PI in front of focus is largest.
+_FRONT_WALL = 1 - 1e-12
 
 
 def _pixel_pair(value):
