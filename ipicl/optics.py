@@ -684,6 +684,11 @@ class OpticalSystem:
         list of float
             z (m), one per reachable size, in the order given.
 
+        Raises
+        ------
+        ValueError
+            If a size is not a finite number > 0.
+
         Examples
         --------
         >>> from ipicl import presets
@@ -691,13 +696,14 @@ class OpticalSystem:
         >>> [round(s.d_pi(z) / s.pixel_pitch) for z in s.depths_of_pi_sizes()]
         [16, 64, 256]
         """
-        out = []
-        for n in sizes_px:
-            try:
-                out.append(float(self.z_from_d_pi(n * self.pixel_pitch)))
-            except ValueError:
-                continue  # larger than any depth gives, or between an astigmatic system's foci
-        return out
+        sizes = np.atleast_1d(np.asarray(sizes_px, dtype=np.float64))
+        if sizes.ndim != 1 or not np.all(np.isfinite(sizes) & (sizes > 0)):
+            raise ValueError(f"sizes_px must be finite PI diameters > 0 (pixels), got {sizes_px!r}")
+        low, high = self.d_pi_range(1)
+        d = sizes * self.pixel_pitch
+        # larger than any depth gives, or at or between an astigmatic system's foci: not reached
+        reached = d[(d > low * (1 + 1e-9)) & (d < high * (1 - 1e-9))]
+        return [float(z) for z in np.atleast_1d(self.z_from_d_pi(reached))]
 
 
 #: Fraction of the focal depth at which the front of the medium (its wall) is taken: the depth

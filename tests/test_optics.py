@@ -205,3 +205,9 @@ def test_depths_of_pi_sizes_give_those_sizes_and_skip_the_unreachable():
     # the far fj_ipi camera's PIs of 64 px lie tens of mm from focus, which `system show` now names
     rows = dict((label, value) for label, value, _ in s.describe())
     assert 20 < rows["z where d_PI = 64 px"] < 40
+
+
+@pytest.mark.parametrize("sizes", [(16, -1), (np.nan,), (0,)])
+def test_depths_of_pi_sizes_refuses_sizes_that_are_not_diameters(sizes):
+    with pytest.raises(ValueError, match="sizes_px must be finite PI diameters > 0"):
+        presets.bubble_tank().depths_of_pi_sizes(sizes)
