@@ -369,7 +369,7 @@ def cmd_fit(args):
     settings = {}
     if args.d_range_um:
         settings["d_range"] = (args.d_range_um[0] * 1e-6, args.d_range_um[1] * 1e-6)
-    for name in ("ensemble", "side", "backend", "precision", "observable"):
+    for name in ("ensemble", "side", "backend", "precision", "observable", "saturation"):
         if getattr(args, name) is not None:
             settings[name] = getattr(args, name)
     if args.no_polish:
@@ -672,6 +672,10 @@ errors of --box-error-px, standing in for a detector).""")
     g.add_argument("--free-amplitude", action="store_true",
                    help="fit each PI's brightness instead of trusting the scattering model's (laser-sheet "
                         "profile, polarisation, absorption; docs/dense_frames.md)")
+    g.add_argument("--saturation", type=float, metavar="COUNTS",
+                   help="the camera's saturation level in the frames' counts (e.g. 255 for 8-bit frames, 4095 for a "
+                        "12-bit camera): pixels at or above it are taken as clipped, and the model is clipped as the "
+                        "camera clips (default: no pixel is taken as clipped; docs/fitting.md)")
     g.add_argument("--ensemble", type=int, metavar="N", help="perturbed restarts of the final stage (default 0); with the default residual polish "
                    "they are extra starts, the uncertainties come from the likelihood")
     g.add_argument("--side", type=int, choices=(1, -1), help="side of focus: 1 beyond the focal plane (default)")

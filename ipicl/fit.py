@@ -176,6 +176,14 @@ class FitSettings:
         to d and z. A lone particle's brightness is the frame gain either way.
     amplitude_range : (float, float)
         Bounds of that relative amplitude (field, not intensity), low <= 1 <= high.
+    saturation : float or None
+        The camera's saturation level (image units; e.g. 255 for an 8-bit frame, 4095 for a
+        12-bit camera): a pixel at or above it says only that the intensity reached it. Where a
+        snippet holds such pixels, every model image is first turned into what the camera
+        records (``mismatch.Saturation``: gain and offset fitted on the pixels below the level,
+        then clipped at it), and the closed-form couplings are fitted on those pixels only.
+        None (default): no pixel is taken as clipped. A snippet without saturated pixels is
+        fitted exactly as without the setting.
     """
 
     d_range: tuple = (20e-6, 300e-6)
@@ -213,6 +221,7 @@ class FitSettings:
     box_reference: str = "particle"
     free_amplitude: bool = False
     amplitude_range: tuple = (1e-2, 1e2)
+    saturation: object = None
 
     def __post_init__(self):
         if not _real_pair(self.d_range) or not 0 < self.d_range[0] < self.d_range[1]:
@@ -260,6 +269,9 @@ class FitSettings:
         for name in ("wide_box_search", "x_scan", "refit_scans"):
             if not (isinstance(getattr(self, name), bool) or getattr(self, name) == "auto"):
                 raise ValueError(f"{name} must be 'auto', True or False, got {getattr(self, name)!r}")
+        if not (self.saturation is None or _real(self.saturation)):
+            raise ValueError(f"saturation must be None or a finite number (image units: the level at which the "
+                             f"camera clips), got {self.saturation!r}")
         if not (_real(self.polish_scan_um) and 0 <= self.polish_scan_um <= 50):
             raise ValueError(f"polish_scan_um must be in [0, 50] um, got {self.polish_scan_um!r}")
 
@@ -479,6 +491,9 @@ class _Problem:
             raise ValueError("the image is constant inside the box: nothing to fit")
         self.obs_spec = mismatch.spectrum(self.obs, st.pad)
         self.snip = mismatch.ObservedSnippet(self.obs)
+        self.camera = None
+        if st.saturation is not None and self.obs.max() >= st.saturation:
+            self.camera = mismatch.Saturation(self.obs, st.saturation)
         target = self.obs ** 2 if st.observable == "modulus" else self.obs
         # centred targets of the closed-form fits (coupling, shares): intensity-like and modulus-like images
         self._power_target = (target - target.mean()).ravel()
@@ -528,7 +543,13 @@ class _Problem:
         return mode
 
     def _finish(self, p, mode, img, beta=None):
-        """:meth:`_render`'s image from the particle's own render ``img`` (of ``_raw_mode(mode)``)."""
+        """:meth:`_render`'s image from the particle's own render ``img`` (of ``_raw_mode(mode)``):
+        the frame model, as the camera records it where the snippet holds saturated pixels."""
+        img = self._model(p, mode, img, beta)
+        return img if self.camera is None else self.camera(img[None])[0]
+
+    def _model(self, p, mode, img, beta=None):
+        """The frame model of :meth:`_finish`, before the camera's clipping."""
         x, y, z, d = p
         bg = self.background
         free = bg is not None and self.st.free_amplitude
@@ -559,9 +580,11 @@ class _Problem:
             return np.sqrt(img)
         return img
 
-    @staticmethod
-    def _lstsq(cols, target):
-        """Least-squares coefficients of ``cols`` (K, P), centred here, for the centred ``target`` (P,)."""
+    def _lstsq(self, cols, target):
+        """Least-squares coefficients of ``cols`` (K, P), centred here, for the centred ``target`` (P,),
+        on the snippet's unsaturated pixels: a clipped pixel does not follow a linear model."""
+        if self.camera is not None:
+            cols, target = cols[:, self.camera.keep], target[self.camera.keep]
         cols = cols - cols.mean(axis=1, keepdims=True)
         k = cols.shape[0]
         gram = np.empty((k, k))
@@ -702,7 +725,10 @@ class _Problem:
         if self.background is None:
             return 1.0
         img = self.background.power
-        return mismatch.residual_mismatch(np.sqrt(img) if self.st.observable == "modulus" else img, self.obs)
+        img = np.sqrt(img) if self.st.observable == "modulus" else img
+        if self.camera is not None:
+            img = self.camera(img[None])[0]
+        return mismatch.residual_mismatch(img, self.obs)
 
     def p_coherent(self, p):
         """P_pos of the image with interference plus P_dia, from one render."""

@@ -211,6 +211,9 @@ class _Joint:
         r1, c1 = max(w[0] + w[2] for w in wins), max(w[1] + w[3] for w in wins)
         self.window = (r0, c0, r1 - r0, c1 - c0)
         self.obs = img[r0:r1, c0:c1]
+        self.camera = None
+        if st.saturation is not None and self.obs.max() >= st.saturation:
+            self.camera = mismatch.Saturation(self.obs, st.saturation)
         self.lower = np.array([p.lower for p in probs])
         self.upper = np.array([p.upper for p in probs])
         self.beta = [coupling[i] for i in cluster]
@@ -242,7 +245,7 @@ class _Joint:
     def image(self, v, fields=None, beta=None):
         """Model of the window for the rows (x, y, z, d) of ``v`` (flat or (N, 4)); ``fields``:
         their :meth:`field`, where already rendered; ``beta``: couplings (N,) in place of
-        :attr:`beta`."""
+        :attr:`beta`. As the camera records it, where the window holds saturated pixels."""
         rows = np.reshape(v, (-1, 4))
         beta = self.beta if beta is None else beta
         f = 0 if self.fixed is None else self.fixed
@@ -250,10 +253,11 @@ class _Joint:
             fk = self.field(rows[k]) if fields is None else fields[k]
             f = f + fk * (beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
         sim = abs2(f)
-        return np.sqrt(sim) if self.st.observable == "modulus" else sim
+        sim = np.sqrt(sim) if self.st.observable == "modulus" else sim
+        return sim if self.camera is None else self.camera(sim[None])[0]
 
-    def residual(self, v):
-        return mismatch.residual_mismatch(self.image(v), self.obs)
+    def residual(self, v, beta=None):
+        return mismatch.residual_mismatch(self.image(v, beta=beta), self.obs)
 
 
 def _branch_bounds(joint, est, periods):
@@ -291,10 +295,27 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
     -------
     (estimates (N, 4), couplings (N,) complex, residual ``mismatch.residual_mismatch``) at the
     best point seen: the start where nothing lowered the residual.
+
+    Where the window holds saturated pixels, the steps are taken on the pixels below saturation
+    (the clipped ones have no smooth model) and the residual returned is :meth:`_Joint.residual`,
+    the camera's clipped model on the whole window, which the callers compare.
     """
+    if joint.camera is not None:
+        p, beta_p, _ = _joint_lm_on(joint, start, beta, iterations, move, joint.camera.keep)
+        f_start = joint.residual(np.ravel(start), beta=beta)
+        f = joint.residual(p.ravel(), beta=beta_p) if p is not start else f_start
+        # a step down on the unclipped pixels can be one up on the clipped ones
+        return (p, beta_p, f) if f < f_start else (start, beta, f_start)
+    return _joint_lm_on(joint, start, beta, iterations, move, None)
+
+
+def _joint_lm_on(joint, start, beta, iterations, move, keep):
+    """:func:`_joint_lm` on the window's pixels ``keep`` (flat bool mask; None: all of them)."""
     system = joint.system
     modulus = joint.st.observable == "modulus"
     obs = joint.obs.ravel()
+    if keep is not None:
+        obs = obs[keep]
     total = float(((obs - obs.mean()) ** 2).sum())
     start = np.asarray(start, float)
     n = start.shape[0]
@@ -308,9 +329,11 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
     def field(row):
         f = joint.field(row).ravel()
         f *= np.exp(-1j * piston_phase(system, row[0], row[2]))
-        return f
+        return f if keep is None else f[keep]
 
     fixed = None if joint.fixed is None else joint.fixed.ravel()
+    if keep is not None and fixed is not None:
+        fixed = fixed[keep]
 
     def evaluate(p, psi, fields):
         c = amp * np.exp(1j * psi)
@@ -337,6 +360,8 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
             # the 8 central-difference neighbours of particle k in one batched render
             shifted = p[k] + np.concatenate([np.diag(steps[k]), -np.diag(steps[k])])
             each = joint.fields(shifted).reshape(8, -1)
+            if keep is not None:
+                each = each[:, keep]
             each *= np.exp(-1j * piston_phase(system, shifted[:, 0], shifted[:, 2]))[:, None]
             for j in range(4):
                 dfield = (each[j] - each[4 + j]) / (2 * steps[k, j])

@@ -15,6 +15,12 @@ and offset, i.e. 1 - R^2 of the linear fit. For white Gaussian pixel noise it is
 log-likelihood up to scale, so its minimum over (x, y, z, d) is the maximum-likelihood estimate and
 its differences between candidates are likelihood ratios (``ipicl.fit`` uses both).
 
+Saturation: a camera clips at its full-scale count, so a saturated pixel says only that the
+intensity reached it. With a ``saturation`` level, :class:`Saturation` turns a simulated snippet
+into what the camera records: gain and offset fitted on the pixels below the level only, then the
+result clipped at it (``clip_to_camera``). Every functional then compares like with like, and a
+saturated pixel costs only where the model stays below the level there.
+
 Structure: ``residual_structure`` tells a residual of pixel noise from one that holds what the model
 does not explain, by the correlation of neighbouring residual pixels in standard errors of white
 noise; it needs no noise level, so it holds for clipped and quantised camera frames too.
@@ -30,7 +36,7 @@ from scipy import ndimage
 from .render import abs2
 
 __all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch",
-           "residual_structure", "glare_columns", "phase_free_mismatch"]
+           "residual_structure", "Saturation", "clip_to_camera", "glare_columns", "phase_free_mismatch"]
 
 _K1, _K2, _WIN = 0.01, 0.03, 7
 
@@ -141,6 +147,100 @@ def _gain(s, o_free):
     cov = free @ o_free
     a = np.where(var > 0, np.maximum(cov, 0) / np.where(var > 0, var, 1), 0.0)
     return a, sm, free
+
+
+class Saturation:
+    """The clipping of an observed snippet's saturated pixels, prepared once for many models.
+
+    Parameters
+    ----------
+    obs : ndarray of shape (M, N)
+        Observed snippet (image units), finite.
+    saturation : float
+        Level (image units) at and above which the camera clipped a pixel.
+
+    Attributes
+    ----------
+    saturation : float
+    keep : ndarray of shape (M N,), bool
+        The pixels below ``saturation``, on which gain and offset are fitted.
+    clipped : int
+        The number of saturated pixels.
+
+    Raises
+    ------
+    ValueError
+        Where fewer than 49 pixels (a 7 x 7 snippet's worth) lie below ``saturation``, or those
+        that do are all equal: then nothing fixes the gain.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> sim = np.add.outer(np.arange(10.0), np.arange(10.0))
+    >>> obs = np.minimum(2 * sim + 1, 30.0)
+    >>> sat = Saturation(obs, 30.0)
+    >>> sat.clipped, bool(np.allclose(sat(sim[None])[0], obs))
+    (10, True)
+    """
+
+    def __init__(self, obs, saturation):
+        obs = _check_obs(obs)
+        if not (isinstance(saturation, (int, float, np.floating, np.integer)) and np.isfinite(saturation)):
+            raise ValueError(f"saturation must be a finite number (image units), got {saturation!r}")
+        self.saturation = float(saturation)
+        flat = obs.ravel()
+        self.keep = flat < self.saturation
+        self.clipped = int(flat.size - self.keep.sum())
+        below = flat[self.keep]
+        if below.size < 49 or below.max() == below.min():
+            raise ValueError(f"only {below.size} of the snippet's {flat.size} pixels lie below saturation "
+                             f"{self.saturation!r} (image units), and they must be at least 49 and not all equal "
+                             "to fix the gain: raise saturation to the camera's full-scale level, or leave it None")
+        self._mean = float(below.mean())
+        self._free = below - self._mean
+
+    def __call__(self, sim):
+        """The camera's image (K, M, N) of simulated snippets ``sim`` (K, M, N): ``min(a sim + b,
+        saturation)``, ``a >= 0`` and ``b`` fitted by least squares on :attr:`keep`."""
+        flat = sim.reshape(sim.shape[0], -1)
+        a, sm, _ = _gain(flat[:, self.keep], self._free)
+        out = flat * a[:, None]
+        out += (self._mean - a * sm)[:, None]
+        np.minimum(out, self.saturation, out=out)
+        return out.reshape(sim.shape)
+
+
+def clip_to_camera(sim, obs, saturation):
+    """Simulated snippet(s) as a camera that clips at ``saturation`` records them (:class:`Saturation`).
+
+    Parameters
+    ----------
+    sim : ndarray of shape (M, N) or (K, M, N)
+        Simulated snippet(s) (any scale).
+    obs : ndarray of shape (M, N)
+        Observed snippet (image units).
+    saturation : float
+        The camera's saturation level (image units): pixels of ``obs`` at or above it are clipped.
+
+    Returns
+    -------
+    ndarray of the shape of ``sim``
+        ``min(a sim + b, saturation)`` with the gain ``a >= 0`` and offset ``b`` fitted on the
+        pixels of ``obs`` below ``saturation``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> sim = np.add.outer(np.arange(10.0), np.arange(10.0))
+    >>> float(clip_to_camera(sim, np.minimum(3 * sim, 40.0), 40.0).max())
+    40.0
+    """
+    obs = _check_obs(obs)
+    sim, single = _as_batch(sim, obs.shape)
+    if not np.all(np.isfinite(sim)):
+        raise ValueError("sim must be finite (no NaN or inf pixels)")
+    out = Saturation(obs, saturation)(np.asarray(sim, dtype=np.float64))
+    return out[0] if single else out
 
 
 def position_mismatch(sim, obs):

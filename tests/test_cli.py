@@ -240,6 +240,8 @@ def test_fit_set_passes_fit_settings_and_rejects_unknown(tmp_path, capsys, tif_f
     assert info["settings"]["fit"]["grid_steps"] == 30
     assert main(["fit", *common, "--out", str(tmp_path / "c"), "--free-amplitude"]) == 0
     assert json.loads((tmp_path / "c" / "run.json").read_text())["settings"]["fit"]["free_amplitude"] is True
+    assert main(["fit", *common, "--out", str(tmp_path / "s"), "--saturation", "65535"]) == 0
+    assert json.loads((tmp_path / "s" / "run.json").read_text())["settings"]["fit"]["saturation"] == 65535
     assert main(["fit", *common, "--out", str(tmp_path / "b"), "--set", "gridsteps=30"]) == 1
     assert "gridsteps" in capsys.readouterr().err
     # Python's spelling of a constant is the constant, not the truthy text "False"
@@ -247,7 +249,7 @@ def test_fit_set_passes_fit_settings_and_rejects_unknown(tmp_path, capsys, tif_f
     assert "seed must be an integer" in capsys.readouterr().err
     assert main(["fit", *common, "--out", str(tmp_path / "e"), "--set", "lattice=False"]) == 0
     assert json.loads((tmp_path / "e" / "run.json").read_text())["settings"]["fit"]["lattice"] is False
-    for bad in ("xtol=-5", "polish=no", "terms=0"):
+    for bad in ("xtol=-5", "polish=no", "terms=0", "saturation=full"):
         assert main(["fit", *common, "--out", str(tmp_path / "f"), "--set", bad]) == 1
         assert bad.split("=")[0] in capsys.readouterr().err
 
