@@ -952,6 +952,8 @@ def _phase_free_candidates(prob, st, base, shift=1):
     base = np.asarray(base, float)
     target = prob._power_target.reshape(prob.obs.shape)
     fixed = None if prob.background is None else prob.background.own[None]
+    # a clipped pixel follows no linear model: the saturated ones are left out
+    keep = None if prob.camera is None else prob.camera.keep.reshape(prob.obs.shape)
 
     def at(d, dy=0, dx=0):
         x = base[0] + _bright_shift(prob, d)
@@ -962,7 +964,7 @@ def _phase_free_candidates(prob, st, base, shift=1):
         return np.array([x, base[1], base[2], d])
 
     def value(p):
-        return mismatch.phase_free_mismatch(_glare_fields(prob, p)[0], target, fixed)[0]
+        return mismatch.phase_free_mismatch(_glare_fields(prob, p)[0], target, fixed, keep=keep)[0]
 
     # the phase-free residual varies on the scale of microns, not of a fringe-phase period: two
     # thirds of the grid of P_dia (on table 1's 28 outliers as many were left, 5, as with all of it)
@@ -978,7 +980,7 @@ def _phase_free_candidates(prob, st, base, shift=1):
         part = ps[c0:c0 + chunk]
         moves = [(0.0, at(d, 0, 0.5)[0] - p[0]) for d, p in zip(ds[c0:c0 + chunk], part)]
         for fields in _glare_fields_many(prob, part, moves):
-            v, dy, dx = mismatch.phase_free_mismatch(np.array(fields), target, fixed, shift)
+            v, dy, dx = mismatch.phase_free_mismatch(np.array(fields), target, fixed, shift, keep)
             h = int(np.argmin(v))
             scanned.append((float(v[h]), int(dy[h]), int(dx[h]) + 0.5 * h))
     vals = np.array([v for v, _, _ in scanned])

@@ -500,7 +500,7 @@ def glare_columns(fields):
     return cols
 
 
-def phase_free_mismatch(fields, obs, fixed=None, shift=0):
+def phase_free_mismatch(fields, obs, fixed=None, shift=0, keep=None):
     """Least-squares residual with the glare points' relative phases free, over integer shifts.
 
     The model of the observed intensity snippet is ``c . glare_columns(fields)`` moved by an
@@ -525,6 +525,9 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
         Images that are not shifted (e.g. the other particles' own-fringe images).
     shift : int
         Largest shift (pixels) tried along each axis, >= 0.
+    keep : ndarray of shape (M, N), bool, optional
+        The pixels the fit is made on (e.g. those below a camera's saturation, :class:`Saturation`);
+        all by default. The residual is then that of those pixels, relative to their own variance.
 
     Returns
     -------
@@ -556,6 +559,13 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
     cols = glare_columns(fields.reshape((-1,) + fields.shape[-3:]))     # (B, J, M, N)
     nb, j = cols.shape[:2]
     fixed = np.zeros((0,) + obs.shape) if fixed is None else np.asarray(fixed, float).reshape((-1,) + obs.shape)
+    if keep is not None:
+        keep = np.asarray(keep, bool)
+        if keep.shape != obs.shape:
+            raise ValueError(f"keep must have the shape of obs {obs.shape}, got {keep.shape}")
+        if not keep.all():
+            best, dy, dx = _phase_free_on(cols, obs, fixed, shift, keep)
+            return (float(best[0]), int(dy[0]), int(dx[0])) if single else (best, dy, dx)
     t = obs - obs.mean()
     total = float((t * t).sum())
     if total == 0:
@@ -607,3 +617,64 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0):
     if single:
         return float(best[0]), int(offsets[dy[0]]), int(offsets[dx[0]])
     return best, offsets[dy], offsets[dx]
+
+
+def _phase_free_on(cols, obs, fixed, shift, keep):
+    """:func:`phase_free_mismatch` of the columns ``cols`` (B, J, M, N) on the pixels ``keep`` (M, N):
+    (best residual (B,), dy (B,), dx (B,)).
+
+    With pixels left out, a moved column's sums over the kept pixels change with the shift, so
+    the Gram matrix is not one for all shifts: each entry is a correlation of the mask with a
+    product of two columns (and the offset's of the mask with a column), by FFT as the
+    right-hand side's. Only snippets with saturated pixels pay for it.
+    """
+    nb, j = cols.shape[:2]
+    w = keep.astype(float)
+    t = np.where(keep, obs - obs[keep].mean(), 0.0)
+    total = float((t * t).sum())
+    if total == 0:
+        return np.ones(nb), np.zeros(nb, int), np.zeros(nb, int)
+    # the offset is one more fixed image, so no column needs centring on the kept pixels
+    fixed = np.concatenate([fixed, np.ones((1,) + obs.shape)])
+    l = fixed.shape[0]
+    m, n = obs.shape
+    pairs = [(a, b) for a in range(j) for b in range(a, j)]
+    prods = np.stack([cols[:, a] * cols[:, b] for a, b in pairs], axis=1)      # (B, P, M, N)
+    s = (2 * shift + 1) ** 2
+    if shift:
+        size = (sp_fft.next_fast_len(m + shift, real=True), sp_fft.next_fast_len(n + shift, real=True))
+        rows = np.r_[0:shift + 1, size[0] - shift:size[0]]
+        cs = np.r_[0:shift + 1, size[1] - shift:size[1]]
+
+    def corr(img, stack):
+        # sum_r img(r) stack(r - s) for every candidate, image of the stack and shift s: (B, K, S)
+        if not shift:
+            return np.einsum("bkmn,mn->bk", stack, img)[..., None]
+        c = sp_fft.irfft2(sp_fft.rfft2(img, size) * np.conj(sp_fft.rfft2(stack, size)), size)
+        return c[:, :, rows][:, :, :, cs].reshape(stack.shape[0], stack.shape[1], -1)
+
+    gram = np.empty((nb, s, j + l, j + l))
+    pp = corr(w, prods)                                                         # (B, P, S)
+    for k, (a, b) in enumerate(pairs):
+        gram[:, :, a, b] = gram[:, :, b, a] = pp[:, k]
+    rhs = np.empty((nb, s, j + l))
+    rhs[:, :, :j] = corr(t, cols).transpose(0, 2, 1)
+    wf = fixed * w
+    ff = wf.reshape(l, -1) @ fixed.reshape(l, -1).T
+    gram[:, :, j:, j:] = ff
+    for q in range(l):
+        cross = corr(wf[q], cols).transpose(0, 2, 1)                            # (B, S, J)
+        gram[:, :, :j, j + q] = cross
+        gram[:, :, j + q, :j] = cross
+    rhs[:, :, j:] = wf.reshape(l, -1) @ t.ravel()
+    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=2, axis2=3))).max(axis=1)      # (B, J + L)
+    scale[scale == 0] = 1.0
+    g = gram / (scale[:, None, :, None] * scale[:, None, None, :])
+    r = rhs / scale[:, None, :]
+    g += 1e-10 * np.eye(j + l)
+    coef = np.linalg.solve(g, r[..., None])[..., 0]
+    res = np.clip((total - np.einsum("bsj,bsj->bs", r, coef)) / total, 0.0, 1.0)
+    k = np.argmin(res, axis=1)
+    offsets = np.r_[0:shift + 1, -shift:0]
+    dy, dx = np.unravel_index(k, (2 * shift + 1, 2 * shift + 1))
+    return res[np.arange(nb), k], offsets[dy], offsets[dx]

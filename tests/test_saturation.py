@@ -25,6 +25,39 @@ def test_clip_to_camera_recovers_a_clipped_linear_image():
         FitSettings(saturation="255")
 
 
+def _two_glare_points():
+    x = np.arange(48.0)
+    disc = np.exp(-((x[:, None] - 24) ** 2 + (x[None, :] - 24) ** 2) / 80.0)
+    f = np.array([disc * np.exp(0.6j * x[None, :]), 0.7 * disc + 0j])
+    return f, np.roll(np.abs(f[0] * np.exp(2.1j) + f[1]) ** 2, 2, axis=1)
+
+
+@pytest.mark.parametrize("shift", [0, 1, 3])
+def test_phase_free_mismatch_on_every_pixel_is_the_plain_one(shift):
+    f, obs = _two_glare_points()
+    rng = np.random.default_rng(0)
+    noisy = obs + rng.normal(0.0, 0.02, obs.shape)
+    fixed = rng.random((2,) + obs.shape)
+    plain = mismatch.phase_free_mismatch(f, noisy + fixed[0], fixed, shift)
+    # the masked path computed for a mask that leaves nothing out (the public call skips it then)
+    on = mismatch._phase_free_on(mismatch.glare_columns(f[None]), noisy + fixed[0], fixed, shift,
+                                 np.ones(obs.shape, bool))
+    assert (int(on[1][0]), int(on[2][0])) == plain[1:]
+    # not to rounding: the plain path takes a moved column's sum over the window as unmoved (it is
+    # zero outside its support), the masked path sums what lies inside (2e-5 apart at 3 px here)
+    assert on[0][0] == pytest.approx(plain[0], rel=1e-4)
+
+
+def test_phase_free_mismatch_leaves_the_saturated_pixels_out():
+    f, obs = _two_glare_points()
+    level = 0.5 * obs.max()
+    clipped = np.minimum(obs, level)
+    plain = mismatch.phase_free_mismatch(f, clipped, shift=3)
+    kept = mismatch.phase_free_mismatch(f, clipped, shift=3, keep=clipped < level)
+    assert plain[0] > 0.01
+    assert kept[0] < 1e-8 and kept[1:] == (0, 2)
+
+
 def _saturated_bubble():
     system = presets.bubble_tank()
     truth = ipicl.Particles(2e-4, -1e-4, 5e-3, 120e-6)
