@@ -132,6 +132,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 PIs per frame, 2 noise PIs")
     ap.add_argument("--free-amplitude", action="store_true", help="fit each PI's brightness (FitSettings.free_amplitude)")
+    ap.add_argument("--saturation", type=float, default=None,
+                    help="camera saturation level in counts (FitSettings.saturation; the frames are 8-bit: 255, "
+                         "or a little below where the roll's interpolation blurs the plateaus)")
     ap.add_argument("--no-roll", action="store_true",
                     help="fit the frames as recorded (default: each frame turned by its measured fringe roll)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -145,6 +148,8 @@ def main(argv=None):
     system = load_system(SYSTEM_FILE)
     # the settings of this check: ensemble off (no uncertainties) and one sweep, to fit the budget
     settings = dict(ensemble=0, free_amplitude=args.free_amplitude)
+    if args.saturation is not None:
+        settings["saturation"] = args.saturation
     sweeps = 1
     rng = np.random.default_rng(args.seed)
     cpu0, wall0 = cpu_seconds(), time.perf_counter()
