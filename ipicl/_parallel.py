@@ -12,6 +12,8 @@ import multiprocessing
 import os
 import pickle
 import tempfile
+import threading
+import time
 
 from threadpoolctl import threadpool_limits
 
@@ -52,8 +54,7 @@ def process_pool(workers, initializer=None, initargs=()):
     try:
         with single_threaded_children():
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_init_from_file if payload else None,
-                                       initargs=(payload,) if payload else ())
+                                       initializer=_start_worker, initargs=(os.getpid(), payload))
             try:
                 yield pool
             except BrokenProcessPool as exc:
@@ -68,10 +69,26 @@ def process_pool(workers, initializer=None, initargs=()):
             os.unlink(payload)
 
 
-def _init_from_file(path):
-    with open(path, "rb") as f:
-        initializer, initargs = pickle.load(f)
-    initializer(*initargs)
+#: Seconds between a worker's checks that the process that started it is still there.
+PARENT_POLL_S = 0.5
+
+
+def _start_worker(parent, path):
+    """Watch the parent (pid ``parent``), then run the pool's initializer pickled at ``path`` (None: none)."""
+    threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True, name="ipicl-parent-watch").start()
+    if path is not None:
+        with open(path, "rb") as f:
+            initializer, initargs = pickle.load(f)
+        initializer(*initargs)
+
+
+def _exit_when_orphaned(parent):
+    # A parent killed outright (SIGKILL, the OOM killer, a batch system's hard limit) runs no
+    # clean-up: its workers, blocked on the task queue, would sit there for ever, each holding a
+    # frame's images. Once the parent is gone the worker is re-parented, so its parent pid changes.
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    os._exit(70)
 
 
 def _refuse_while_spawning():
