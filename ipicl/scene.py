@@ -140,6 +140,35 @@ class Tracers:
         return Emitters(self.x, self.y, self.z, self.amplitude, np.arange(len(self)))
 
 
+def line_of_sight_phase(system, x, z, d, w):
+    """Phase (rad, in [0, 2 pi)) of each glare point for the tilt of the particle's line of sight.
+
+    The glare points' amplitudes are those of the scattering angle of the chief ray, and their
+    offsets ``w d / 2`` lie across that ray; the emitters sit in the plane across the optical
+    axis, which the chief ray crosses at ``atan(x / (n B_1(z)))``. The path difference of the tilt,
+    ``k x w d / (2 B_1)`` (``k`` of vacuum, ``B_1`` reduced), puts their far field back on the
+    scattering amplitude's: without it the aperture field of a particle 1 mm off the axis
+    correlated 0.37-0.89 with Lorenz-Mie's (0.98 on the axis); with it 0.97-0.99
+    (``tests/test_models_audit.py``).
+
+    Parameters
+    ----------
+    system : OpticalSystem
+    x, z, d : ndarray of shape (N,)
+        Particle centres along the scattering-plane direction and from the focal plane, and
+        diameters (m).
+    w : ndarray of shape (N, G)
+        Glare-point positions along e_theta (radii), as ``scattering.emitter_table`` gives them.
+
+    Returns
+    -------
+    ndarray of shape (N, G)
+    """
+    k = 2 * np.pi / system.wavelength
+    scale = k * x * d / (2 * system.b1(z))
+    return np.mod(scale[:, None] * w, 2 * np.pi)
+
+
 def illumination_phase(system, x, z):
     """Phase (rad, in [0, 2 pi)) of the illuminating wave at (x, z): ``k n (x sin theta_0 - z cos theta_0)``.
 
@@ -243,7 +272,8 @@ class Particles:
                 f"particle {k} at x = {float(self.x[k])!r} m, z = {float(self.z[k])!r} m is seen at a scattering "
                 f"angle of {float(theta[k])!r} rad, outside [0, pi]: with this system's scattering_angle "
                 f"({system.scattering_angle!r} rad) x must keep theta_0 + atan(x / (n B_1(z))) in [0, pi]") from None
-        amp = amp * np.exp(1j * illumination_phase(system, self.x, self.z))[:, None]
+        amp = amp * np.exp(1j * (illumination_phase(system, self.x, self.z)[:, None] + line_of_sight_phase(
+            system, self.x, self.z, self.d, w)))
         rows, cols = np.nonzero(valid)
         # finite: the particle's checked parameters, |w| <= 1 and amplitudes that emitter_table keeps finite
         return Emitters._built(

@@ -268,3 +268,31 @@ def test_dense_frame_truth_density_and_seed():
     r = 0.5 * s.d_pi(truth.z) / PITCH
     assert np.all((col - r >= 1 - 1e-9) & (col + r <= shape[1] - 2 + 1e-9))
     assert np.all((row - r >= 1 - 1e-9) & (row + r <= shape[0] - 2 + 1e-9))
+
+
+@pytest.mark.parametrize("angle_deg", [None, 60.0])
+@pytest.mark.parametrize("d", [60e-6, 150e-6])
+@pytest.mark.parametrize("x_p", [0.0, 0.5e-3, -1e-3, 3e-3])
+def test_aperture_field_of_an_off_axis_particle_is_lorenz_mie(angle_deg, d, x_p):
+    """The emitters' field across the aperture against Lorenz-Mie's far field, an independent
+    reference: ``S(theta(x_a)) exp(i k (x_a - x_p)^2 / (2 B_1))``, with ``theta(x_a)`` the scattering
+    angle of the direction from the particle to the aperture point ``x_a`` (the particle seen
+    from the lens centre at ``x_p - x_a``) and the centre's paraxial spherical wave. On the axis the
+    glare-point model correlated 0.98 with it; 1 mm off the axis only 0.37-0.88 before the
+    line-of-sight phase (the glare points' plane tilted with the chief ray)."""
+    import ipicl
+    from ipicl.scattering import mie_S1S2
+
+    system = presets.bubble_tank() if angle_deg is None else presets.single_lens(
+        scattering_angle=math.radians(angle_deg))
+    k = 2 * math.pi / system.wavelength
+    x_a = np.linspace(-1.0, 1.0, 801) * system.aperture_diameter / 2
+    z = 5e-3
+    b1 = float(system.b1(z))
+    em = ipicl.Particles(x_p, 0.0, z, d).emitters(system)
+    model = sum(a * np.exp(1j * k * (x_a - x_j) ** 2 / (2 * b1)) for a, x_j in zip(em.amplitude, em.x))
+    s1, s2 = mie_S1S2(system.relative_index, math.pi * d * system.n_medium / system.wavelength,
+                      system.scattering_angle_at(x_p - x_a, z))
+    mie = (s1 if system.polarisation == "perpendicular" else s2) * np.exp(1j * k * (x_a - x_p) ** 2 / (2 * b1))
+    corr = abs(np.vdot(mie, model)) / (np.linalg.norm(mie) * np.linalg.norm(model))
+    assert corr > 0.97
