@@ -371,9 +371,12 @@ def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
     # the box and the expected pixel position are the recorded (rolled) frame's
     c_rec, r_rec = original_pixels(col, row, a, SHAPE)
     box = Box(float(c_rec[0]) + 0.4, float(r_rec[0]) - 0.3, SYSTEM.d_pi(truth.z[0]) / SYSTEM.pixel_pitch + 0.5)
-    plain = run_frames([path], SYSTEM, boxes=[[box]], workers=1, box_uncertainty_px=1.5, **FAST)
+    # polished: the 1 um on d is the polish's accuracy (u_d 0.25 um on this frame unrolled); without
+    # it d is known to its search interval only, and lands 1.1 um off on the unrolled frame too
+    precise = dict(FAST, polish=True)
+    plain = run_frames([path], SYSTEM, boxes=[[box]], workers=1, box_uncertainty_px=1.5, **precise)
     turned = run_frames([path], SYSTEM, boxes=[[box]], workers=1, box_uncertainty_px=1.5, roll="auto",
-                        out=tmp_path / "out", **FAST)
+                        out=tmp_path / "out", **precise)
     (p,), (t,) = plain.rows, turned.rows
     assert abs(np.degrees(turned.frames[0]["roll"]) - 6.0) < 1.0
     assert json.loads((tmp_path / "out" / "run.json").read_text())["settings"]["roll"] == "auto"
