@@ -247,10 +247,11 @@ def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_searc
 
 
 def test_branches_within_dchi2_widen_the_d_uncertainty_to_cover_a_wrong_branch():
-    # table 1's draw 39 (seed 20299): at the paper's noise the data prefer a branch 3 fringe
-    # periods (1.07 um) from the truth (bench/results/branches.md); walking on past the first
-    # neighbour while the branches stay within a chi-square of 4 weighs them into the uncertainty
-    system, p, obs, box = table1_draw(39)
+    # table 1's draw 23 (seed 20283): at the paper's noise the data prefer a branch 4 fringe
+    # periods (1.43 um) from the truth, by a chi-square of 1.5 over the truth's own branch
+    # (bench/branches.py); walking on past the first neighbour while the branches stay within a
+    # chi-square of 4 weighs them into the uncertainty
+    system, p, obs, box = table1_draw(23)
     near = fit_particle(obs, system, box, branch_dchi2=0.0)
     walked = fit_particle(obs, system, box, branch_dchi2=4.0)
     d_err = abs(near.d - p.d[0])
