@@ -504,16 +504,21 @@ def test_valley_z_keeps_the_fringe_frequency():
 
 
 def test_lone_particle_on_a_bound_gets_its_basins_screened_again():
-    # table 2 protocol frame (seed 740, noise 0.001, +-1 px boxes): particle 12 is alone; the
-    # global diameter search at its box picks a basin 105 um off, x runs to its bound to follow
-    # the glare points, and the basins screened again where the fit ended hold the right one
+    # table 2 protocol frame (seed 1110, noise 0.001, +-1 px boxes): particle 16 (90.7 um) is
+    # alone; the global diameter search at its box picks a basin 203 um off and, without the
+    # phase-free search, the fit ends 4.3 um off with x and z on their bounds; the basins
+    # screened again where it ended hold the right one. The phase-free search is off because
+    # with it no lone particle of frames 700-1190 leaves the fit from its box in a basin that
+    # the re-screen then finds
     system = presets.bubble_tank()
-    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=740, noise_var=0.001)
-    err = np.random.default_rng(741).uniform(-1, 1, (20, 3))[12]
+    img, truth = synth.dense_frame(system, n=20, shape=(560, 560), seed=1110, noise_var=0.001)
+    err = np.random.default_rng(1111).uniform(-1, 1, (20, 3))[16]
     col, row = system.to_pixels(truth.x, truth.y, truth.z, img.shape)
-    box = ipicl.Box(col[12] + err[0], row[12] + err[1], system.d_pi(truth.z[12]) / system.pixel_pitch + err[2])
-    res = ipicl.fit_frame(img, system, [box])
-    assert abs(res.particles.d[0] - truth.d[12]) < 2e-6
+    box = ipicl.Box(col[16] + err[0], row[16] + err[1], system.d_pi(truth.z[16]) / system.pixel_pitch + err[2])
+    first = ipicl.fit_particle(img, system, box, phase_free=False)
+    assert first.status == "at_bound" and abs(first.d - truth.d[16]) > 3e-6
+    res = ipicl.fit_frame(img, system, [box], phase_free=False)
+    assert abs(res.particles.d[0] - truth.d[16]) < 2e-6
 
 
 @pytest.mark.parametrize("free_amplitude", [False, True])
