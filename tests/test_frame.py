@@ -562,15 +562,19 @@ def _table2_subframe(seed, idx, scale=1.0):
 
 
 def test_boundary_pass_models_another_clusters_pi_in_the_window():
-    """Table 2, frame 760: a dim 22.7 um bubble whose window holds the rim of a bright PI of
-    another cluster was sized 132 um with that PI unexplained; with it in the model the bubble
-    is sized within a few fringe periods."""
-    img, system, boxes, sub = _table2_subframe(760, [1, 2, 18])
-    res = ipicl.fit_frame(img, system, boxes)
+    """Table 2, frame 750: a 62.6 um bubble whose window holds the rim of a 153 um bubble's PI
+    of another cluster is sized 11 um large (status ok) with that PI unexplained; with it in the
+    model the bubble is sized within a few fringe periods. The frame's noise variance is given:
+    estimated from this subframe's pixels, the PIs of the frame's other particles would count
+    as noise and shut the restarts that bring the bubble that near first."""
+    img, system, boxes, sub = _table2_subframe(750, [0, 8, 3])
+    alone = ipicl.fit_frame(img, system, boxes[:2], noise_var=0.001)
+    assert abs(alone.particles.d[0] - sub.d[0]) > 10e-6
+    res = ipicl.fit_frame(img, system, boxes, noise_var=0.001)
     assert res.clusters == [[0, 1], [2]]
     assert "boundary" in res.timings
     d_err = np.abs(res.particles.d - sub.d)
-    assert d_err[1] < 3e-6, d_err * 1e6
+    assert d_err[0] < 3e-6, d_err * 1e6
     assert np.all(d_err < 3e-6)
 
 
