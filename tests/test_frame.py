@@ -578,14 +578,30 @@ def test_boundary_pass_models_another_clusters_pi_in_the_window():
     assert np.all(d_err < 3e-6)
 
 
-def test_low_signal_particle_of_a_cluster_is_screened_again_with_its_neighbours_in_place():
-    """Table 2, frame 700: a 42.8 um bubble almost covered by two others (IoA 0.95) settles in
-    a wrong basin during the sweeps (+23 um, low_signal); screened again after the joint fit it
-    is within a few fringe periods, and so are its neighbours."""
-    img, system, boxes, sub = _table2_subframe(700, [1, 14, 15])
-    res = ipicl.fit_frame(img, system, boxes)
-    assert res.clusters == [[0, 1, 2]]
-    d_err = np.abs(res.particles.d - sub.d)
+def test_doubtful_particles_of_a_cluster_are_screened_again_with_their_neighbours_in_place(monkeypatch):
+    """Table 2, frame 930: in a cluster of five a 67.4 um bubble (IoA 0.30) is left at a bound
+    in a wrong basin by the joint fit (23 um small); screened again with its neighbours in
+    place, as are the cluster's other doubtful ones (a low_signal one among them), it is within
+    a few fringe periods, and so are its neighbours."""
+    from ipicl import frame
+
+    img, system, boxes, sub = _table2_subframe(930, [8, 10, 15, 16, 18])
+    cluster = [0, 1, 2, 3, 4]
+    assert overlap_clusters(boxes, 5.0) == [cluster]
+    screened = []
+    keep = frame._keep_if_lower
+
+    def recording(joint, live, est, fits, coupling, adopt, refit, members, rounds=1):
+        screened.append({i: (fits[i].status, est[i][3]) for i in members})
+        keep(joint, live, est, fits, coupling, adopt, refit, members, rounds)
+
+    monkeypatch.setattr(frame, "_keep_if_lower", recording)
+    fits = frame._fit_cluster(img, system, boxes, cluster, FitSettings(), 1.0, 3, 8)[0]
+    (before,) = screened
+    status, d = before[4]
+    assert status == "at_bound" and abs(d - sub.d[4]) > 10e-6
+    assert "low_signal" in [s for s, _ in before.values()]
+    d_err = np.abs([fits[i][1][3] - sub.d[i] for i in cluster])
     assert np.all(d_err < 4e-6), d_err * 1e6
 
 
