@@ -228,12 +228,13 @@ def table1_draw(k, noise_var=0.1):
 
 
 def test_aliased_particle_whose_spectrum_misses_is_found_by_the_phase_free_search():
-    # table 1's draw 119 (bench/table1.py, seed 20379): a 60 um bubble 1.4 mm from focus, its
-    # fringes aliased; at the paper's noise the spectrum functional's two best basins are 106
-    # and 139 um, and the fit used to end 43 um off
+    # table 1's protocol, draw 949 (bench/table1.py, seed 21209): a 226 um bubble 1.8 mm from
+    # focus, its fringes aliased; at the paper's noise the spectrum functional's two best basins
+    # are 36 and 55 um off, the phase-free search's best 0.9 um. Of the benchmark's 200 draws
+    # only draw 34 misses by over 20 um, and there the data prefer a point 3.5 um off
     from ipicl.fit import FitSettings, _global_diameter, _phase_free_candidates, _Problem
 
-    system, p, obs, box = table1_draw(119)
+    system, p, obs, box = table1_draw(949)
     d = float(p.d[0])
     st = FitSettings()
     prob = _Problem(obs, system, box, 1.0, st)
