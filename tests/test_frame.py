@@ -876,11 +876,11 @@ def _droplet_among_truth(seed, i):
     return true_p, _speckle_step(system, truth.z[i]), problem
 
 
-@pytest.mark.parametrize("seed,i,scan", [(750, 14, "y_scan"), (740, 19, "x_scan")])
+@pytest.mark.parametrize("seed,i,scan", [(700, 1, "y_scan"), (740, 19, "x_scan")])
 def test_overlapped_droplet_from_a_wide_box_finds_its_basin_by_the_place_scans(seed, i, scan):
-    # 750/14 (61 um under two others, IoA 0.65) kept a y 2 px off without the y scan, sized
-    # 29 um; 740/19 (88.6 um) needed the x scan too, sized 54 um with the y scan alone. Their
-    # cross-interference makes the residual's basin in x and y a speckle wide
+    # 700/1 (46.2 um, IoA 0.36) kept a y 15 speckle steps (34 um) off without the y scan, sized
+    # 26 um small; 740/19 (88.6 um) needs the x scan too, sized 34 um with the y scan alone.
+    # Their cross-interference makes the residual's basin in x and y a speckle wide
     from ipicl.fit import _scan_x, _scan_y, _solve
 
     true_p, step, problem = _droplet_among_truth(seed, i)
