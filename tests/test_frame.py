@@ -919,14 +919,15 @@ def _refits_with_and_without(seed, i, offset, setting):
     return true_p, step, fits
 
 
-@pytest.mark.parametrize("seed,i,offset_um", [(710, 4, (7.4, 0.5, -14.2)), (740, 16, (8.1, -0.1, -13.4))])
+@pytest.mark.parametrize("seed,i,offset_um", [(710, 4, (7.4, 0.5, -14.2)), (700, 14, (8.0, 0.0, -13.0))])
 def test_refit_from_a_wrong_basin_with_its_disc_in_place_screens_along_the_valley(seed, i, offset_um):
-    # a droplet half under its neighbours (IoA 0.36 and 0.99) came out of a frame from +-5 px
-    # boxes with d 14 and 13 um small and x a pixel (7-8 um) over, so that its disc stayed in
-    # place; every other particle at its truth, a refit from that estimate kept the wrong
-    # basin: its other diameters were screened at the estimate's x, a disc's shift away from
-    # where they fit (wide_box_search=False also drops the branch descent: the defaults before
-    # the valley screen kept these basins too)
+    # a droplet under its neighbours (IoA 0.36 and 0.97) with d 13-14 um small and x a pixel
+    # (7-8 um) over, so that its disc stays in place: 710/4 came out of a frame from +-5 px
+    # boxes there before the line-of-sight phase, 700/14 is started so alike. Every other
+    # particle at its truth, a refit from that estimate kept the wrong basin: its other
+    # diameters were screened at the estimate's x, a disc's shift away from where they fit
+    # (wide_box_search=False also drops the branch descent: the defaults before the valley
+    # screen kept these basins too)
     dx, dy, dd = (v * 1e-6 for v in offset_um)
     true_p, step, fits = _refits_with_and_without(seed, i, np.array([dx, dy, 0.0, dd]), "wide_box_search")
     assert abs(fits[True].d - true_p[3]) < 1e-6
