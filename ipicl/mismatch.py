@@ -602,21 +602,10 @@ def phase_free_mismatch(fields, obs, fixed=None, shift=0, keep=None):
         gram[:, :, :j, j:] = cross.transpose(0, 2, 1, 3)
         gram[:, :, j:, :j] = cross.transpose(0, 2, 3, 1)
         rhs[:, :, j:] = ff @ t.ravel()
-    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=2, axis2=3))).max(axis=1)     # (B, J + L)
-    scale[scale == 0] = 1.0
-    g = gram / (scale[:, None, :, None] * scale[:, None, None, :])
-    r = rhs / scale[:, None, :]
-    # a column that is all but zero (a glare point the window barely sees) must not blow up the fit
-    g += 1e-10 * np.eye(j + l)
-    coef = np.linalg.solve(g, r[..., None])[..., 0]
-    res = np.clip((total - np.einsum("bsj,bsj->bs", r, coef)) / total, 0.0, 1.0)
-    k = np.argmin(res, axis=1)
-    offsets = np.r_[0:shift + 1, -shift:0]
-    dy, dx = np.unravel_index(k, (2 * shift + 1, 2 * shift + 1))
-    best = res[np.arange(nb), k]
+    best, dy, dx = _best_shift(gram, rhs, total, shift)
     if single:
-        return float(best[0]), int(offsets[dy[0]]), int(offsets[dx[0]])
-    return best, offsets[dy], offsets[dx]
+        return float(best[0]), int(dy[0]), int(dx[0])
+    return best, dy, dx
 
 
 def _phase_free_on(cols, obs, fixed, shift, keep):
@@ -667,14 +656,22 @@ def _phase_free_on(cols, obs, fixed, shift, keep):
         gram[:, :, :j, j + q] = cross
         gram[:, :, j + q, :j] = cross
     rhs[:, :, j:] = wf.reshape(l, -1) @ t.ravel()
-    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=2, axis2=3))).max(axis=1)      # (B, J + L)
+    return _best_shift(gram, rhs, total, shift)
+
+
+def _best_shift(gram, rhs, total, shift):
+    """The least-squares fits of the normal equations ``gram`` (B, S, C, C), ``rhs`` (B, S, C) of
+    each candidate and shift, and the best shift of each: (residual relative to ``total`` (B,),
+    dy (B,), dx (B,))."""
+    scale = np.sqrt(np.abs(np.diagonal(gram, axis1=2, axis2=3))).max(axis=1)     # (B, C)
     scale[scale == 0] = 1.0
     g = gram / (scale[:, None, :, None] * scale[:, None, None, :])
     r = rhs / scale[:, None, :]
-    g += 1e-10 * np.eye(j + l)
+    # a column that is all but zero (a glare point the window barely sees) must not blow up the fit
+    g += 1e-10 * np.eye(g.shape[-1])
     coef = np.linalg.solve(g, r[..., None])[..., 0]
     res = np.clip((total - np.einsum("bsj,bsj->bs", r, coef)) / total, 0.0, 1.0)
     k = np.argmin(res, axis=1)
     offsets = np.r_[0:shift + 1, -shift:0]
     dy, dx = np.unravel_index(k, (2 * shift + 1, 2 * shift + 1))
-    return res[np.arange(nb), k], offsets[dy], offsets[dx]
+    return res[np.arange(res.shape[0]), k], offsets[dy], offsets[dx]
