@@ -491,9 +491,7 @@ class _Problem:
             raise ValueError("the image is constant inside the box: nothing to fit")
         self.obs_spec = mismatch.spectrum(self.obs, st.pad)
         self.snip = mismatch.ObservedSnippet(self.obs)
-        self.camera = None
-        if st.saturation is not None and self.obs.max() >= st.saturation:
-            self.camera = mismatch.Saturation(self.obs, st.saturation)
+        self.camera = mismatch.Saturation.of(self.obs, st.saturation)
         target = self.obs ** 2 if st.observable == "modulus" else self.obs
         # centred targets of the closed-form fits (coupling, shares): intensity-like and modulus-like images
         self._power_target = (target - target.mean()).ravel()
@@ -546,7 +544,7 @@ class _Problem:
         """:meth:`_render`'s image from the particle's own render ``img`` (of ``_raw_mode(mode)``):
         the frame model, as the camera records it where the snippet holds saturated pixels."""
         img = self._model(p, mode, img, beta)
-        return img if self.camera is None else self.camera(img[None])[0]
+        return img if self.camera is None else self.camera(img)
 
     def _model(self, p, mode, img, beta=None):
         """The frame model of :meth:`_finish`, before the camera's clipping."""
@@ -727,7 +725,7 @@ class _Problem:
         img = self.background.power
         img = np.sqrt(img) if self.st.observable == "modulus" else img
         if self.camera is not None:
-            img = self.camera(img[None])[0]
+            img = self.camera(img)
         return mismatch.residual_mismatch(img, self.obs)
 
     def p_coherent(self, p):

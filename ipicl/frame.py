@@ -211,9 +211,7 @@ class _Joint:
         r1, c1 = max(w[0] + w[2] for w in wins), max(w[1] + w[3] for w in wins)
         self.window = (r0, c0, r1 - r0, c1 - c0)
         self.obs = img[r0:r1, c0:c1]
-        self.camera = None
-        if st.saturation is not None and self.obs.max() >= st.saturation:
-            self.camera = mismatch.Saturation(self.obs, st.saturation)
+        self.camera = mismatch.Saturation.of(self.obs, st.saturation)
         self.lower = np.array([p.lower for p in probs])
         self.upper = np.array([p.upper for p in probs])
         self.beta = [coupling[i] for i in cluster]
@@ -254,7 +252,7 @@ class _Joint:
             f = f + fk * (beta[k] * np.exp(-1j * piston_phase(self.system, x, z)))
         sim = abs2(f)
         sim = np.sqrt(sim) if self.st.observable == "modulus" else sim
-        return sim if self.camera is None else self.camera(sim[None])[0]
+        return sim if self.camera is None else self.camera(sim)
 
     def residual(self, v, beta=None):
         return mismatch.residual_mismatch(self.image(v, beta=beta), self.obs)
@@ -303,7 +301,7 @@ def _joint_lm(joint, start, beta, iterations=15, move=None):
     if joint.camera is not None:
         p, beta_p, _ = _joint_lm_on(joint, start, beta, iterations, move, joint.camera.keep)
         f_start = joint.residual(np.ravel(start), beta=beta)
-        f = joint.residual(p.ravel(), beta=beta_p) if p is not start else f_start
+        f = f_start if np.array_equal(p, start) else joint.residual(p.ravel(), beta=beta_p)
         # a step down on the unclipped pixels can be one up on the clipped ones
         return (p, beta_p, f) if f < f_start else (start, beta, f_start)
     return _joint_lm_on(joint, start, beta, iterations, move, None)

@@ -29,6 +29,8 @@ The SSIM and NCC functionals lie in [-1, 1] (lower is better) and take a batch o
 shape (K, M, N), so a global search or finite differences evaluate many candidates at once.
 """
 
+import numbers
+
 import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage
@@ -179,13 +181,14 @@ class Saturation:
     >>> sim = np.add.outer(np.arange(10.0), np.arange(10.0))
     >>> obs = np.minimum(2 * sim + 1, 30.0)
     >>> sat = Saturation(obs, 30.0)
-    >>> sat.clipped, bool(np.allclose(sat(sim[None])[0], obs))
+    >>> sat.clipped, bool(np.allclose(sat(sim), obs))
     (10, True)
     """
 
     def __init__(self, obs, saturation):
         obs = _check_obs(obs)
-        if not (isinstance(saturation, (int, float, np.floating, np.integer)) and np.isfinite(saturation)):
+        if isinstance(saturation, (bool, np.bool_)) or not (isinstance(saturation, numbers.Real)
+                                                            and np.isfinite(saturation)):
             raise ValueError(f"saturation must be a finite number (image units), got {saturation!r}")
         self.saturation = float(saturation)
         flat = obs.ravel()
@@ -199,10 +202,19 @@ class Saturation:
         self._mean = float(below.mean())
         self._free = below - self._mean
 
+    @classmethod
+    def of(cls, obs, saturation):
+        """The clipping of ``obs`` (M, N) at ``saturation`` (image units), or None where the level
+        is None or no pixel of ``obs`` reaches it: there is then nothing to clip."""
+        if saturation is None or not np.max(obs) >= saturation:
+            return None
+        return cls(obs, saturation)
+
     def __call__(self, sim):
-        """The camera's image (K, M, N) of simulated snippets ``sim`` (K, M, N): ``min(a sim + b,
-        saturation)``, ``a >= 0`` and ``b`` fitted by least squares on :attr:`keep`."""
-        flat = sim.reshape(sim.shape[0], -1)
+        """The camera's image of simulated snippet(s) ``sim`` ((M, N) or (K, M, N)), of the same
+        shape: ``min(a sim + b, saturation)``, ``a >= 0`` and ``b`` fitted by least squares on
+        :attr:`keep`, each snippet its own."""
+        flat = sim.reshape(-1, self.keep.size)
         a, sm, _ = _gain(flat[:, self.keep], self._free)
         out = flat * a[:, None]
         out += (self._mean - a * sm)[:, None]
@@ -239,7 +251,7 @@ def clip_to_camera(sim, obs, saturation):
     sim, single = _as_batch(sim, obs.shape)
     if not np.all(np.isfinite(sim)):
         raise ValueError("sim must be finite (no NaN or inf pixels)")
-    out = Saturation(obs, saturation)(np.asarray(sim, dtype=np.float64))
+    out = Saturation(obs, saturation)(sim)
     return out[0] if single else out
 
 
@@ -630,29 +642,32 @@ def _phase_free_on(cols, obs, fixed, shift, keep):
     pairs = [(a, b) for a in range(j) for b in range(a, j)]
     prods = np.stack([cols[:, a] * cols[:, b] for a, b in pairs], axis=1)      # (B, P, M, N)
     s = (2 * shift + 1) ** 2
+    spec_cols = spec_prods = None
     if shift:
         size = (sp_fft.next_fast_len(m + shift, real=True), sp_fft.next_fast_len(n + shift, real=True))
         rows = np.r_[0:shift + 1, size[0] - shift:size[0]]
         cs = np.r_[0:shift + 1, size[1] - shift:size[1]]
+        # the stacks' spectra once: every image below is correlated with the same columns
+        spec_cols, spec_prods = (np.conj(sp_fft.rfft2(a, size)) for a in (cols, prods))
 
-    def corr(img, stack):
+    def corr(img, stack, spec):
         # sum_r img(r) stack(r - s) for every candidate, image of the stack and shift s: (B, K, S)
         if not shift:
             return np.einsum("bkmn,mn->bk", stack, img)[..., None]
-        c = sp_fft.irfft2(sp_fft.rfft2(img, size) * np.conj(sp_fft.rfft2(stack, size)), size)
+        c = sp_fft.irfft2(sp_fft.rfft2(img, size) * spec, size)
         return c[:, :, rows][:, :, :, cs].reshape(stack.shape[0], stack.shape[1], -1)
 
     gram = np.empty((nb, s, j + l, j + l))
-    pp = corr(w, prods)                                                         # (B, P, S)
+    pp = corr(w, prods, spec_prods)                                             # (B, P, S)
     for k, (a, b) in enumerate(pairs):
         gram[:, :, a, b] = gram[:, :, b, a] = pp[:, k]
     rhs = np.empty((nb, s, j + l))
-    rhs[:, :, :j] = corr(t, cols).transpose(0, 2, 1)
+    rhs[:, :, :j] = corr(t, cols, spec_cols).transpose(0, 2, 1)
     wf = fixed * w
     ff = wf.reshape(l, -1) @ fixed.reshape(l, -1).T
     gram[:, :, j:, j:] = ff
     for q in range(l):
-        cross = corr(wf[q], cols).transpose(0, 2, 1)                            # (B, S, J)
+        cross = corr(wf[q], cols, spec_cols).transpose(0, 2, 1)                 # (B, S, J)
         gram[:, :, :j, j + q] = cross
         gram[:, :, j + q, :j] = cross
     rhs[:, :, j:] = wf.reshape(l, -1) @ t.ravel()
