@@ -133,8 +133,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 PIs per frame, 2 noise PIs")
     ap.add_argument("--free-amplitude", action="store_true", help="fit each PI's brightness (FitSettings.free_amplitude)")
     ap.add_argument("--saturation", type=float, default=None,
-                    help="camera saturation level in counts (FitSettings.saturation; the frames are 8-bit: 255, "
-                         "or a little below where the roll's interpolation blurs the plateaus)")
+                    help="camera saturation level in counts (FitSettings.saturation; the frames are 8-bit: 255). "
+                         "The turn by the roll keeps the clipped pixels at the level (frames_io.derotate)")
     ap.add_argument("--no-roll", action="store_true",
                     help="fit the frames as recorded (default: each frame turned by its measured fringe roll)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -167,7 +167,7 @@ def main(argv=None):
             # `ipicl fit --roll auto`: detected on the recorded frame, boxes moved with the turn
             rolls[png.stem] = fringe_roll(img, boxes)
             boxes = derotated_boxes(boxes, rolls[png.stem], img.shape, expand=True)
-            img = derotate(img, rolls[png.stem], expand=True)
+            img = derotate(img, rolls[png.stem], expand=True, saturation=args.saturation)
             png = scratch / f"{png.stem}.npy"
             np.save(png, img)
         inputs.append(png)
@@ -200,7 +200,7 @@ def main(argv=None):
             continue
         parts = Particles([r["x"] for r in rows], [r["y"] for r in rows], [r["z"] for r in rows],
                           [r["d"] for r in rows])
-        model = model_image(system, parts, img.shape, img)
+        model = model_image(system, parts, img.shape, img, saturation=args.saturation)
         good = 0
         for r in rows:
             box = Box(r["box_col"], r["box_row"], r["box_d_px"])
@@ -250,7 +250,13 @@ def main(argv=None):
                     amp = float(np.percentile(patch[disc_mask(img.shape, q["box"], (r0, c0, nr, nc))], 99)) - background
                     sigma = amp / snr
                     noise_rng = np.random.default_rng([args.seed, level, int(q["box"].x_px), int(q["box"].y_px)])
-                    img[r0:r0 + nr, c0:c0 + nc] = patch + noise_rng.normal(0.0, sigma, patch.shape)
+                    noisy = patch + noise_rng.normal(0.0, sigma, patch.shape)
+                    if args.saturation is not None:
+                        # a camera clips the noisier frame too; a clipped pixel's true level lies
+                        # somewhere above, so it stays clipped
+                        noisy = np.where(patch >= args.saturation, args.saturation,
+                                         np.minimum(noisy, args.saturation))
+                    img[r0:r0 + nr, c0:c0 + nc] = noisy
                     meta.append((snr, key, q))
                 path = scratch / f"{key}_snr{snr:g}.npy"
                 np.save(path, img)

@@ -8,6 +8,7 @@ PNG), never a gamma-encoded PNG made for viewing.
 
 import contextlib
 import logging
+import numbers
 import threading
 import warnings
 from pathlib import Path
@@ -241,7 +242,7 @@ def turned_shape(shape, angle, expand=False):
     return (int(np.ceil(rows * c + cols * s - 1e-9)), int(np.ceil(cols * c + rows * s - 1e-9)))
 
 
-def derotate(image, angle, expand=False):
+def derotate(image, angle, expand=False, saturation=None):
     """The frame turned about its centre so that a direction at ``angle`` becomes the +x axis.
 
     The forward model puts the scattering plane along the pixel rows (fringes along the
@@ -249,6 +250,12 @@ def derotate(image, angle, expand=False):
     frame by the roll (:func:`ipicl.detect.fringe_roll` measures it) brings them back. Cubic
     spline interpolation; the corners that come from outside the frame take its median (its
     background), not a replicated edge, which would draw streaks.
+
+    With ``saturation``, the camera's clipped pixels stay clipped: a pixel of the turned frame
+    whose nearest recorded pixel was at or above the level is set to the level, and the
+    spline's overshoot is cut there, so the fit's saturation mask (``FitSettings.saturation``)
+    finds the same plateaus after the turn. Without it the interpolation rounds their borders
+    to values below the level, which the fit would then take as unclipped.
 
     Parameters
     ----------
@@ -260,6 +267,9 @@ def derotate(image, angle, expand=False):
     expand : bool
         Enlarge the frame to hold all of the turned one (:func:`turned_shape`), so that no PI
         near a corner is cut off; the centre, the optical axis, stays the centre.
+    saturation : float or None
+        The camera's saturation level (the frame's units), as given to the fit; None: the
+        frame is interpolated as it is.
 
     Returns
     -------
@@ -268,7 +278,8 @@ def derotate(image, angle, expand=False):
     Raises
     ------
     ValueError
-        If ``image`` is not 2-D or ``angle`` is not finite and in [-pi/2, pi/2].
+        If ``image`` is not 2-D, ``angle`` is not finite and in [-pi/2, pi/2], or
+        ``saturation`` is not a finite number.
 
     Examples
     --------
@@ -284,12 +295,24 @@ def derotate(image, angle, expand=False):
     if img.ndim != 2:
         raise ValueError(f"image must be 2-D, got shape {img.shape}")
     angle = _check_angle(angle)
+    if saturation is not None:
+        if isinstance(saturation, (bool, np.bool_)) or not (isinstance(saturation, numbers.Real)
+                                                            and np.isfinite(saturation)):
+            raise ValueError(f"saturation must be a finite number (the frame's units) or None, got {saturation!r}")
+        saturation = float(saturation)
     if angle == 0.0:
         return img.copy()
     mat = _roll_matrix(angle)
     out_shape = turned_shape(img.shape, angle, expand)
-    return ndi.affine_transform(img, mat, offset=_centre(img.shape) - mat @ _centre(out_shape),
-                                output_shape=out_shape, order=3, mode="constant", cval=float(np.median(img)))
+    offset = _centre(img.shape) - mat @ _centre(out_shape)
+    out = ndi.affine_transform(img, mat, offset=offset, output_shape=out_shape, order=3, mode="constant",
+                               cval=float(np.median(img)))
+    if saturation is not None:
+        clipped = ndi.affine_transform((img >= saturation).astype(np.uint8), mat, offset=offset,
+                                       output_shape=out_shape, order=0, mode="constant", cval=0)
+        out = np.minimum(out, saturation)
+        out[clipped.astype(bool)] = saturation
+    return out
 
 
 def _check_angle(angle, name="angle"):

@@ -174,7 +174,7 @@ def _pictures(image, system, boxes, res, rows, st, max_side):
     over = overlay(image, boxes, circles, labels, [r["status"] for r in rows], centres=centres,
                    max_side=max_side)
     model = model_image(system, res.particles, image.shape, image, backend=st.backend, queue=st.queue,
-                        precision=st.precision)
+                        precision=st.precision, saturation=st.saturation)
     resid = residual_panels(image, model, max_side=None if max_side is None else int(1.5 * max_side))
     return {"overlay": png_bytes(over), "residual": png_bytes(resid)}
 
@@ -248,7 +248,7 @@ def fit_one_frame(task):
                 # enlarged to hold all of the recorded frame: no box near a corner falls outside
                 recorded_shape = image.shape
                 boxes = derotated_boxes(boxes, out["roll"], recorded_shape, expand=True)
-                image = derotate(image, out["roll"], expand=True)
+                image = derotate(image, out["roll"], expand=True, saturation=st.saturation)
         out["n_boxes"] = len(boxes)
         t2 = time.perf_counter()
         out["seconds"]["detect"] = t2 - t1

@@ -5,6 +5,7 @@ library is needed; :func:`png_bytes` and :func:`write_png` store them.
 """
 
 import io
+import numbers
 from pathlib import Path
 
 import numpy as np
@@ -205,7 +206,8 @@ def overlay(image, boxes=(), circles=None, labels=None, status=None, centres=Non
     return np.asarray(im)
 
 
-def model_image(system, particles, shape, observed, *, backend="numpy", queue=None, precision="double"):
+def model_image(system, particles, shape, observed, *, backend="numpy", queue=None, precision="double",
+                saturation=None):
     """The rendered frame model with one gain per particle and a common background offset.
 
     The inverse problem fits each particle with its own gain and offset (illumination varies over
@@ -213,7 +215,9 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
     background is the frame outside all PI discs, smoothed over a PI diameter (it follows
     illumination gradients); each particle's field is rendered on its own window, scaled by the
     least-squares gain of its intensity against the observed disc less the background, and the
-    scaled fields are summed coherently.
+    scaled fields are summed coherently. With ``saturation``, as the fit does
+    (``FitSettings.saturation``): the gains are fitted on the disc pixels below the level and the
+    model is clipped at it, as the camera clipped the frame.
 
     Parameters
     ----------
@@ -226,6 +230,8 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
         The observed frame (sets the gains and the background).
     backend, queue, precision
         Passed to :func:`ipicl.render`.
+    saturation : float or None
+        The camera's saturation level (the frame's units); None: every pixel at its value.
 
     Returns
     -------
@@ -249,8 +255,12 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
     shape = tuple(int(v) for v in shape)
     if obs.shape != shape:
         raise ValueError(f"observed must have the frame shape {shape}, got {obs.shape}")
+    if saturation is not None and (isinstance(saturation, (bool, np.bool_)) or not isinstance(saturation, numbers.Real)
+                                   or not np.isfinite(saturation)):
+        raise ValueError(f"saturation must be a finite number (the frame's units) or None, got {saturation!r}")
     if len(particles) == 0:
         return np.full(shape, float(np.median(obs)))
+    unclipped = np.ones(shape, bool) if saturation is None else obs < saturation
     col, row = system.to_pixels(particles.x, particles.y, particles.z, shape)
     d_px = np.atleast_1d(system.d_pi(particles.z)) / system.pixel_pitch
     rr, cc = np.mgrid[:shape[0], :shape[1]]
@@ -278,12 +288,13 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
         e = render(system, one, shape, mode="field", window=(r0, c0, nr, nc), backend=backend, queue=queue,
                    precision=precision)
         inten = np.abs(e) ** 2
-        mask = discs[i][r0:r0 + nr, c0:c0 + nc]
+        mask = discs[i][r0:r0 + nr, c0:c0 + nc] & unclipped[r0:r0 + nr, c0:c0 + nc]
         den = float((inten[mask] ** 2).sum())
         excess = obs[r0:r0 + nr, c0:c0 + nc][mask] - background[r0:r0 + nr, c0:c0 + nc][mask]
         gain = max(0.0, float((excess * inten[mask]).sum()) / den) if den > 0 else 0.0
         field[r0:r0 + nr, c0:c0 + nc] += np.sqrt(gain) * e
-    return np.abs(field) ** 2 + background
+    model = np.abs(field) ** 2 + background
+    return model if saturation is None else np.minimum(model, float(saturation))
 
 
 def _background(obs, covered, scale_px):

@@ -116,3 +116,46 @@ def test_saturated_overlapping_frame_keeps_every_fringe_branch():
     assert np.all(np.abs(p.z - truth.z) < system.dz_per_pixel(truth.z))
     # a branch is 0.36 um here: every particle on its own
     assert np.all(np.abs(p.d - truth.d) < 0.1e-6)
+
+
+def test_a_rolled_cameras_clipped_pixels_stay_clipped_through_the_turn():
+    from ipicl.frames_io import derotate
+
+    system, truth, img, box = _saturated_bubble()
+    level = 0.3
+    roll = np.radians(7.0)
+    # the camera sees the scene turned by its roll and clips it; the fit turns the frame back
+    recorded = np.minimum(derotate(img, -roll), level)
+    plain = derotate(recorded, roll)
+    turned = derotate(recorded, roll, saturation=level)
+    n = np.count_nonzero(recorded >= level)
+    # the premise: the spline rounds the plateaus' borders below the level (and overshoots inside)
+    assert np.count_nonzero(plain >= level) < 0.7 * n and plain.max() > level
+    assert abs(np.count_nonzero(turned >= level) - n) < 0.03 * n and turned.max() == level
+    # the pixels left below the level are the spline's, untouched
+    np.testing.assert_array_equal(turned[turned < level], plain[turned < level])
+    fit_plain = ipicl.fit_particle(plain, system, box, saturation=level)
+    assert not _within_tolerances(system, fit_plain, truth)
+    fit = ipicl.fit_particle(turned, system, box, saturation=level)
+    assert fit.status == "ok" and _within_tolerances(system, fit, truth)
+    for bad in (float("nan"), "255", True):
+        with pytest.raises(ValueError, match="saturation must be a finite number"):
+            derotate(recorded, roll, saturation=bad)
+
+
+def test_model_image_clips_as_the_camera_did():
+    from ipicl.plots import model_image
+
+    system = presets.bubble_tank()
+    parts = ipicl.Particles([-3e-4, 3e-4], [0.0, 0.0], [2.5e-3, 2.5e-3], [80e-6, 150e-6])
+    shape = (112, 128)
+    a = ipicl.render(system, parts[0], shape, backend="numpy")
+    b = ipicl.render(system, parts[1], shape, backend="numpy")
+    level = 1.2
+    obs = np.minimum(3.0 * a / a.max() + 1.0 * b / b.max() + 0.2, level)
+    assert np.count_nonzero(obs >= level) > 100
+    rms = [np.sqrt(np.mean((model_image(system, parts, shape, obs, saturation=s) - obs) ** 2)) for s in (None, level)]
+    # the clipped peaks pull the gains off unless they are left out of them
+    assert rms[1] < 0.02 * obs.std() < rms[0]
+    with pytest.raises(ValueError, match="saturation must be a finite number"):
+        model_image(system, parts, shape, obs, saturation=float("inf"))
