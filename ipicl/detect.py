@@ -674,25 +674,39 @@ def detect(image, system=None, *, min_radius_px=None, max_radius_px=None, z_rang
     return boxes
 
 
-def fringe_roll(image, boxes=None):
+def fringe_roll(image, boxes=None, method="auto"):
     """Roll of the frame: the angle of the direction across the PIs' fringes (rad).
 
     The forward model has the scattering plane along the pixel rows, so its fringes run along
     the columns and the direction across them is +x. A camera rolled about its optical axis
     records every PI's fringes turned by the same angle; unmodelled, a roll of a few degrees
     shifts the fringes of a 60-pixel PI by most of a period from its top to its bottom and no
-    fit can match them. The angle is the dominant direction of the sum of the PIs' gradient
-    structure tensors (Gaussian derivatives of sigma 1 pixel), each normalised to unit trace so
-    that bright PIs do not outvote dim ones. Pass it to :func:`ipicl.frames_io.derotate` to turn
-    the frame back.
+    fit can match them. Each PI's fringes are a peak of its Fourier spectrum: the PI is cut out
+    under a cos^2 window reaching zero at its rim, zero-padded to 4 times its size (or 1024), and
+    the peak (refined by parabolas through its neighbours) sets its angle. The frame's angle is
+    the median, weighted by the boxes' scores, over the PIs whose peak lies at least 3 fringes
+    across the PI: a neighbour's fringes, a PI's rim seen through the window or a spurious box
+    moves a few of them, and the median ignores those. A gradient structure tensor, the
+    fallback where no PI shows 3 fringes, sees the PIs' rims and clutter as much as their
+    fringes and all but loses fringes near the Nyquist limit (``bench/results/roll.md``: on
+    rendered frames rolled by up to 10 degrees the spectra's median error is 0.01-0.06 degree,
+    the tensor's 0.06-7). Fringes above the Nyquist limit are read at their aliased direction,
+    which is how the samples show them (and a frame of such PIs cannot be turned back by
+    interpolation anyway): on dense bubble frames where many are, the spectra's worst frame read
+    25 degrees off, the tensor's 41. Pass the angle to :func:`ipicl.frames_io.derotate`
+    to turn the frame back.
 
     Parameters
     ----------
     image : ndarray of shape (M, N)
         Raw frame.
     boxes : sequence of Box, optional
-        The PIs to measure on (by default :func:`detect`'s); of them, those of score >= 0.5
-        (all of them where fewer than three score so high): weak circles are mostly noise.
+        The PIs to measure on (by default :func:`detect`'s). The tensor uses those of score
+        >= 0.5 (all of them where fewer than three score so high): weak circles are mostly noise.
+    method : {"auto", "spectrum", "tensor"}
+        "spectrum": the spectral peaks only; "tensor": the structure tensor only (Gaussian
+        derivatives of sigma 1 pixel, each PI's tensor normalised to unit trace so that bright
+        PIs do not outvote dim ones); "auto": the spectra, the tensor where no PI shows 3 fringes.
 
     Returns
     -------
@@ -702,7 +716,7 @@ def fringe_roll(image, boxes=None):
     Raises
     ------
     ValueError
-        If ``image`` is invalid or no PI (with fringes) is found.
+        If ``image`` or ``method`` is invalid, or no PI (with fringes) is found.
 
     Examples
     --------
@@ -714,26 +728,91 @@ def fringe_roll(image, boxes=None):
     >>> round(float(np.degrees(fringe_roll(frame, [Box(60, 60, 60)]))), 1)
     8.0
     """
+    if method not in ("auto", "spectrum", "tensor"):
+        raise ValueError(f"fringe_roll: method must be 'auto', 'spectrum' or 'tensor', got {method!r}")
     img = _check_image(image)
     found = detect(img) if boxes is None else list(boxes)
+    if not found:
+        raise ValueError("fringe_roll: no particle image found to measure the fringes on")
+    if method != "tensor":
+        read = [(a, max(float(b.score), 0.0)) for b in found for a in [_spectral_fringe_angle(img, b)]
+                if a is not None]
+        if read:
+            return _fold_direction(_weighted_median(*zip(*read)))
+        if method == "spectrum":
+            raise ValueError("fringe_roll: no particle image shows 3 fringes across it (method 'spectrum')")
     boxes = [b for b in found if b.score >= 0.5]
     if len(boxes) < 3:
         boxes = found
-    if not boxes:
-        raise ValueError("fringe_roll: no particle image found to measure the fringes on")
     # Gaussian derivatives: isotropic, where the Sobel operator turns a tilt of 8 degrees at
     # 0.2 cycles per pixel into 7
     grad = (ndi.gaussian_filter(img, 1.0, order=(0, 1)), ndi.gaussian_filter(img, 1.0, order=(1, 0)))
     across = _fringe_direction(grad, boxes)
     if across is None:
         raise ValueError("fringe_roll: the particle images show no gradient (no fringes)")
-    angle = math.atan2(float(across[1]), float(across[0]))
-    # a direction, not a vector: fold into (-pi/2, pi/2]
+    return _fold_direction(math.atan2(float(across[1]), float(across[0])))
+
+
+def _weighted_median(values, weights):
+    """The weighted median of ``values`` (the plain one where every weight is 0)."""
+    v, w = np.asarray(values, float), np.asarray(weights, float)
+    if not w.sum() > 0:
+        return float(np.median(v))
+    order = np.argsort(v, kind="stable")
+    cum = np.cumsum(w[order])
+    return float(v[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+def _fold_direction(angle):
+    """``angle`` (rad) of a direction, not a vector: folded into (-pi/2, pi/2]."""
     if angle <= -math.pi / 2:
         angle += math.pi
     elif angle > math.pi / 2:
         angle -= math.pi
     return angle
+
+
+def _spectral_fringe_angle(img, box, min_fringes=3.0):
+    """Angle (rad, in [-pi/2, pi/2]) of the peak of the PI's windowed spectrum, or None.
+
+    None where the PI is off the frame, flat, or its peak lies less than ``min_fringes`` fringes
+    across the PI: the window's own spectrum (and the PI's disc) fills the lowest frequencies,
+    which are cut below 1.5 fringes.
+    """
+    r = 0.5 * box.d_px
+    m, n = img.shape
+    r0, r1 = max(int(math.floor(box.y_px - r)), 0), min(int(math.ceil(box.y_px + r)) + 1, m)
+    c0, c1 = max(int(math.floor(box.x_px - r)), 0), min(int(math.ceil(box.x_px + r)) + 1, n)
+    if r < 1.0 or r1 - r0 < 3 or c1 - c0 < 3:
+        return None
+    yy, xx = np.ogrid[r0:r1, c0:c1]
+    rho = np.hypot(yy - box.y_px, xx - box.x_px) / r
+    w = np.where(rho < 1.0, np.cos(0.5 * np.pi * np.minimum(rho, 1.0)) ** 2, 0.0)
+    if not w.sum() > 0:
+        return None
+    snip = img[r0:r1, c0:c1]
+    snip = w * (snip - (w * snip).sum() / w.sum())
+    # padding sets the bin the parabola refines; past 1024 bins it buys nothing a PI can resolve
+    side = max(snip.shape)
+    size = 1 << int(math.ceil(math.log2(max(side, min(4 * side, 1024)))))
+    power = np.abs(np.fft.rfft2(snip, (size, size))) ** 2  # half plane fx >= 0: a direction
+    fy = np.fft.fftfreq(size)[:, None]
+    fx = np.fft.rfftfreq(size)[None, :]
+    power[np.hypot(fx, fy) < 1.5 / box.d_px] = 0.0
+    i, j = np.unravel_index(np.argmax(power), power.shape)
+    if not power[i, j] > 0:
+        return None
+
+    def vertex(lo, mid, hi):
+        den = lo - 2.0 * mid + hi
+        return 0.5 * (lo - hi) / den if den < 0 else 0.0
+    py = fy[i, 0] + vertex(power[i - 1, j], power[i, j], power[(i + 1) % size, j]) / size
+    px = fx[0, j]
+    if 0 < j < power.shape[1] - 1:
+        px += vertex(power[i, j - 1], power[i, j], power[i, j + 1]) / size
+    if math.hypot(px, py) * box.d_px < min_fringes:
+        return None
+    return math.atan2(py, px)
 
 
 def _drop_glare_partners(img, boxes, roll=0.0):

@@ -358,6 +358,58 @@ def test_fringe_roll_measures_the_tilt_of_rendered_fringes(frames):
         fringe_roll(np.zeros((40, 40)) + np.arange(40.0), [])
 
 
+def test_fringe_roll_reads_near_nyquist_fringes_from_their_spectra(frames):
+    """Fringes at 0.37-0.44 cycles per pixel (frames 0, 2, 3), which the gradient tensor's
+    Gaussian derivatives all but lose, read from their spectral peak; a PI with under 3 fringes
+    (frame 1) is left to the tensor."""
+    from ipicl.detect import fringe_roll
+    from ipicl.frames_io import derotate, original_pixels
+
+    paths, truths = frames
+    for k in (0, 2, 3):
+        img, truth = read_frame(paths[k]), truths[k]
+        col, row = SYSTEM.to_pixels(truth.x, truth.y, truth.z, SHAPE)
+        d_px = SYSTEM.d_pi(truth.z[0]) / SYSTEM.pixel_pitch
+        for deg in (6.0, -3.0):
+            tilted = derotate(img, -np.radians(deg))
+            c, r = original_pixels(col, row, np.radians(deg), SHAPE)
+            box = [Box(c[0], r[0], d_px)]
+            assert abs(np.degrees(fringe_roll(tilted, box)) - deg) < 0.4
+            assert fringe_roll(tilted, box) == fringe_roll(tilted, box, method="spectrum")
+    img, truth = read_frame(paths[1]), truths[1]
+    col, row = SYSTEM.to_pixels(truth.x, truth.y, truth.z, SHAPE)
+    box = [Box(col[0], row[0], SYSTEM.d_pi(truth.z[0]) / SYSTEM.pixel_pitch)]
+    assert fringe_roll(img, box) == fringe_roll(img, box, method="tensor")
+    with pytest.raises(ValueError, match="3 fringes"):
+        fringe_roll(img, box, method="spectrum")
+    with pytest.raises(ValueError, match="method must be"):
+        fringe_roll(img, box, method="fft")
+
+
+def test_fringe_roll_of_a_dense_frame_ignores_a_spurious_box():
+    from ipicl.detect import fringe_roll
+    from ipicl.frames_io import derotate, original_pixels
+
+    shape = (400, 400)
+    img, truth = synth.dense_frame(SYSTEM, n=12, shape=shape, seed=0, noise_var=0.001)
+    col, row = SYSTEM.to_pixels(truth.x, truth.y, truth.z, shape)
+    d_px = SYSTEM.d_pi(truth.z) / SYSTEM.pixel_pitch
+    roll = np.radians(4.0)
+    tilted = derotate(img, -roll)
+    c, r = original_pixels(col, row, roll, shape)
+    boxes = [Box(a, b, d) for a, b, d in zip(c, r, d_px)]
+    assert abs(np.degrees(fringe_roll(tilted, boxes) - roll)) < 0.1
+    # more boxes on noise-free fringes at 30 degrees than PIs with fringes, each of a score far
+    # below the PIs': a plain median would read 30
+    yy, xx = np.indices(shape)
+    tilt = np.radians(30.0)
+    stripes = 0.5 * (1 + np.cos(2 * np.pi * 0.2 * (np.cos(tilt) * xx + np.sin(tilt) * yy)))
+    patch = np.hypot(xx - 30, yy - 30) < 25
+    spurious = np.where(patch, stripes, tilted)
+    weak = [Box(30, 30, 50, score=0.05)] * 15
+    assert abs(np.degrees(fringe_roll(spurious, boxes + weak) - roll)) < 0.1
+
+
 def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
     from ipicl.detect import detect
     from ipicl.frames_io import derotate, original_pixels
