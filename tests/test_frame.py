@@ -939,37 +939,45 @@ def test_refit_from_a_wrong_basin_with_its_disc_in_place_screens_along_the_valle
     assert abs(fits[False].d - true_p[3]) > 10e-6
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "premise gone since the glare points' line-of-sight phase (2026-12-22) changed this frame: particle 4's "
-    "first re-screen now stays at 47.6 um, so no second one runs; the test needs a new draw"))
 def test_a_particle_moved_to_another_basin_by_its_re_screen_is_screened_again(monkeypatch):
-    # table 2, droplet frame 710 at +-5 px: particle 4 (48.1 um, half under its neighbours)
-    # came out of its box at 20.2 um; the second sweep's re-screen, from there, moved it to
-    # 33.9 um (status ok), its x a pixel over, where the frame's fit left it; screened again
-    # from 33.9 um, where its disc now sits, it finds its basin
+    """The second sweep screens every particle's diameter basins again under the now complete
+    background; a later sweep does so again for a particle the last re-screen moved to another
+    basin (its basins were screened at the old place, and the place moves with d), and only
+    refines one whose re-screen kept its basin. (Table 2's droplet frame 710 once showed it on
+    real fits: a 48.1 um droplet, half under its neighbours, re-screened from 20.2 to 33.9 um
+    and from there to its basin; the line-of-sight phase of 2026-12-22 changed that frame, so
+    a scripted solver holds the rule.)"""
     from ipicl import frame
-    from ipicl.frame import _fit_cluster
+    from ipicl.fit import ParticleFit
 
-    system, img, truth, boxes = _droplet_frame(710)
-    cluster = [4, 8, 12, 18]
-    assert cluster in overlap_clusters(boxes, 5.0 + 4.0)
+    st = FitSettings(polish=False)
+    basin = (st.d_range[1] - st.d_range[0]) / (st.grid_steps - 1)
+    jumps = {0: [3 * basin, 2 * basin, 0.2 * basin], 1: [0.2 * basin]}  # each re-screen's move of d
     calls = []
-    solve = frame._solve
 
-    def recording(prob, st, t0, start=None, refine_only=False, rescreen=False):
-        fit = solve(prob, st, t0, start=start, refine_only=refine_only, rescreen=rescreen)
-        if prob.window == snippet_window(img.shape, boxes[4], 5.0) and rescreen:
-            calls.append((start[3], fit.d))
-        return fit
+    class Problem:
+        def __init__(self, i):
+            self.i = i
 
-    monkeypatch.setattr(frame, "_solve", recording)
-    fits = _fit_cluster(img, system, boxes, cluster, FitSettings(), 5.0, 3, 8)[0]
-    # two re-screens in the sweeps: the second from where the first moved it
-    assert len(calls) >= 2
-    assert abs(calls[0][1] - calls[0][0]) > 5e-6
-    assert calls[1][0] == calls[0][1]
-    assert abs(fits[4][0].d - truth.d[4]) < 1e-6
+        def coupling(self, values):
+            return 1.0 + 0j
+
+    def solve(prob, st_, t0, start=None, refine_only=False, rescreen=False):
+        calls.append((prob.i, rescreen))
+        d = 100e-6 if start is None else start[3]
+        if rescreen:
+            d += jumps[prob.i].pop(0)
+        return ParticleFit(0.0, 0.0, 2e-3, d, "ok", dict.fromkeys("xyzd", 0.0), {}, 1, 0.0)
+
+    monkeypatch.setattr(frame, "_problem_among", lambda img, system, boxes, i, *rest: Problem(i))
+    monkeypatch.setattr(frame, "_solve", solve)
+    boxes = [ipicl.Box(20, 20, 16), ipicl.Box(30, 20, 16)]
+    fits = frame._fit_cluster(np.zeros((50, 50)), None, boxes, [0, 1], st, 1.0, 5, 8)[0]
+    screened = {i: [again for k, again in calls if k == i] for i in (0, 1)}
+    assert screened[0] == [False, True, True, True, False]
+    assert screened[1] == [False, True, False, False, False]
+    assert not jumps[0] and not jumps[1]
+    assert fits[0][0].d == pytest.approx(100e-6 + 5.2 * basin)
 
 
 def test_refit_from_an_estimate_a_few_speckles_off_in_y_scans_y_too():
