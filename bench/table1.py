@@ -1,10 +1,10 @@
 """Paper table 1 protocol: single particle images, FFT+BB against the inverse problem.
 
-Usage: python bench/table1.py [--n 200] [--workers 2] [--noise-var 0.1] [--out bench/results/table1.md]
+Usage: python bench/table1.py [--n 200] [--workers 2] [--noise-var 0.1] [--no-clip] [--out bench/results/table1.md]
 
 On the bubble preset: n particles with x, y in [-1, 1] mm, z in [1, 8] mm, d in [20, 300] um, one
 per frame (the sensor's shape), noise of ``ipicl.synth.add_noise`` (mean 0.1, variance
-``--noise-var`` of the normalised image, clipped to [0, 1]). Box errors are drawn uniformly in
+``--noise-var`` of the normalised image, clipped to [0, 1] unless ``--no-clip``). Box errors are drawn uniformly in
 +-1 px for centre and diameter and the same draws times 5 give the +-5 px boxes; FFT+BB uses the
 +-1 px boxes. Reported: median |error| of x, y, z, d, d outliers (> 10 um), improvement factors over
 FFT+BB (for x, y, z the imposed box error), and the median wall time per particle (each worker a
@@ -35,7 +35,7 @@ PAPER = {  # paper table 1: median errors (um) and outliers
 }
 
 
-def make_case(seed, noise_var):
+def make_case(seed, noise_var, clip=True):
     import ipicl
     from ipicl import presets, synth
 
@@ -51,18 +51,18 @@ def make_case(seed, noise_var):
     n = int(2 * win) + 1
     img = np.zeros(shape)
     img[r0:r0 + n, c0:c0 + n] = ipicl.render(system, p, shape, window=(r0, c0, n, n), backend="numpy")
-    obs = synth.add_noise(img, rng, var=noise_var)
+    obs = synth.add_noise(img, rng, var=noise_var, clip=clip)
     err = rng.uniform(-1, 1, 3)
     return system, obs, truth, (float(col[0]), float(row[0]), float(d_px)), err
 
 
 def run_one(args):
-    seed, noise_var, configs = args
+    seed, noise_var, configs, clip = args
     import ipicl
     from ipicl.scattering.geometric import _trace_rays_memo
     from ipicl.scattering.glare import _emitter_table_memo
 
-    system, obs, truth, (col, row, d_px), err = make_case(seed, noise_var)
+    system, obs, truth, (col, row, d_px), err = make_case(seed, noise_var, clip)
     out = {"truth": truth}
     box1 = ipicl.Box(col + err[0], row + err[1], d_px + err[2])
     try:
@@ -106,6 +106,7 @@ def summarise(results, labels):
         has = np.isfinite(unc).all(axis=1)
         cover = (err[has] <= 2 * unc[has]).mean(axis=0) if has.any() else np.full(4, np.nan)
         rows[label] = dict(median=np.nanmedian(err, axis=0), outliers=int(np.sum(~(err[:, 3] <= 10))),
+                           near=int(np.sum(err[:, 3] <= 0.1)),
                            seconds=float(np.median(secs)), failed=failed, n=len(results), cover=cover)
     return rows
 
@@ -121,19 +122,20 @@ def write_table(rows, args, elapsed, speed, path):
         f"process(es), one thread each; forward model: numpy float64 reference path",
         _host.speed_line(*speed),
         f"- {args.n} particles, x, y in [-1, 1] mm, z in [1, 8] mm, d in [20, 300] um; noise: normalised "
-        f"image + N(0.1, variance {args.noise_var}), clipped to [0, 1]; total wall time {elapsed / 60:.1f} min",
+        f"image + N(0.1, variance {args.noise_var}), {'not clipped' if args.no_clip else 'clipped to [0, 1]'}; total wall time {elapsed / 60:.1f} min",
         "",
-        "Median |error| (um); outliers: |d error| > 10 um (failed fits count as outliers); time: median wall",
-        "seconds per particle on one core. FFT+BB x, y, z are the box's own (imposed) errors.",
+        "Median |error| (um); outliers: |d error| > 10 um (failed fits count as outliers); d within 0.1 um:",
+        "on the true fringe branch (a branch is one fringe period of d, 0.36 um at the median); time: median",
+        "wall seconds per particle on one core. FFT+BB x, y, z are the box's own (imposed) errors.",
         "",
-        "| method | x | y | z | d | d outliers | failed | s / particle | paper x, y, z, d |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| method | x | y | z | d | d outliers | d within 0.1 um | failed | s / particle | paper x, y, z, d |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for label, r in rows.items():
         m = r["median"]
         paper = PAPER.get(label)
         lines.append(f"| {label} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[3]:.3f} | {r['outliers']} / {r['n']} | "
-                     f"{r['failed']} | {r['seconds']:.2f} | {', '.join(map(str, paper)) if paper else '-'} |")
+                     f"{r['near']} / {r['n']} | {r['failed']} | {r['seconds']:.2f} | {', '.join(map(str, paper)) if paper else '-'} |")
     lines += ["", "Reported uncertainty: share of particles with |error| <= 2 x uncertainty (0.95 for a calibrated",
               "Gaussian standard deviation):", "", "| method | x | y | z | d |", "| --- | ---: | ---: | ---: | ---: |"]
     for label, r in rows.items():
@@ -151,8 +153,8 @@ def write_table(rows, args, elapsed, speed, path):
     return "\n".join(lines)
 
 
-def run(n=200, workers=2, noise_var=0.1, seed=20260, configs=CONFIGS):
-    jobs = [(seed + i, noise_var, configs) for i in range(n)]
+def run(n=200, workers=2, noise_var=0.1, seed=20260, configs=CONFIGS, clip=True):
+    jobs = [(seed + i, noise_var, configs, clip) for i in range(n)]
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
             results = list(ex.map(run_one, jobs))
@@ -167,11 +169,13 @@ def main():
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--noise-var", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=20260)
+    parser.add_argument("--no-clip", action="store_true",
+                        help="leave the noisy image unclipped (the clipping's share of the errors)")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "table1.md"))
     args = parser.parse_args()
     speed = [_host.speed_reference()]
     t0 = time.perf_counter()
-    rows = run(args.n, args.workers, args.noise_var, args.seed)
+    rows = run(args.n, args.workers, args.noise_var, args.seed, clip=not args.no_clip)
     elapsed = time.perf_counter() - t0
     speed.append(_host.speed_reference())
     print(write_table(rows, args, elapsed, speed, args.out))
