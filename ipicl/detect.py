@@ -54,7 +54,7 @@ from ._noise import difference_noise, quantisation_step
 from .box import Box
 from .frames_io import _check_angle
 
-__all__ = ["detect", "check_settings", "fringe_roll", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
+__all__ = ["detect", "check_settings", "fringe_roll", "fringe_roll_field", "boxes_from_csv", "boxes_from_labelme", "match_circles"]
 
 # Defaults: see docs/detection.md for the reasoning behind each value.
 DEFAULT_MIN_RADIUS_PX = 8.0
@@ -738,7 +738,8 @@ def fringe_roll(image, boxes=None, method="auto"):
         read = [(a, max(float(b.score), 0.0)) for b in found for a in [_spectral_fringe_angle(img, b)]
                 if a is not None]
         if read:
-            return _fold_direction(_weighted_median(*zip(*read)))
+            angles, weights = map(np.array, zip(*read))
+            return _fold_direction(_weighted_median(_unwrapped(angles, weights), weights))
         if method == "spectrum":
             raise ValueError("fringe_roll: no particle image shows 3 fringes across it (method 'spectrum')")
     boxes = [b for b in found if b.score >= 0.5]
@@ -751,6 +752,101 @@ def fringe_roll(image, boxes=None, method="auto"):
     if across is None:
         raise ValueError("fringe_roll: the particle images show no gradient (no fringes)")
     return _fold_direction(math.atan2(float(across[1]), float(across[0])))
+
+
+def fringe_roll_field(image, boxes=None, min_score=0.5, min_pis=6):
+    """How the direction across the PIs' fringes turns over the frame: a least-squares plane.
+
+    :func:`fringe_roll` gives a frame one angle, which the model's scattering plane (along the
+    rows for every particle) assumes. A line of sight off the plane of the illumination and the
+    optical axis turns the glare points' separation, and so the fringes, on the image: the
+    fj_ipi frames' direction turns by about 4 degrees from their top row to their bottom
+    (``bench/results/roll_field.md``). Here each PI's angle is read from its own spectrum (as in
+    :func:`fringe_roll`) and ``angle = a0 + a_col (col - c0) + a_row (row - r0)`` is fitted to
+    them, ``(c0, r0)`` the frame's centre.
+
+    Parameters
+    ----------
+    image : ndarray of shape (M, N)
+        Raw frame.
+    boxes : sequence of Box, optional
+        The PIs to measure on (by default :func:`detect`'s); those of score >= ``min_score``
+        with at least 3 fringes across them are used.
+    min_score : float
+        Least box score used, in [0, 1].
+    min_pis : int
+        Fewest PIs for a plane (>= 4); below, None is returned.
+
+    Returns
+    -------
+    dict or None
+        ``angle`` (rad, at the frame's centre), ``per_col`` and ``per_row`` (rad per pixel),
+        their standard errors ``se_col`` and ``se_row``, ``spread`` (rad: the standard deviation
+        of the PIs' angles about the plane) and ``n`` (PIs used); None where fewer than
+        ``min_pis`` PIs qualify.
+
+    Raises
+    ------
+    ValueError
+        If ``image`` is invalid, ``min_score`` is not in [0, 1] or ``min_pis`` is not an
+        integer >= 4.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> yy, xx = np.indices((400, 400))
+    >>> frame, boxes = np.zeros((400, 400)), []
+    >>> for cx in (70, 200, 330):
+    ...     for cy in (70, 200, 330):
+    ...         tilt = np.radians(5.0 + 0.01 * (cy - 199.5))   # 1 degree more per 100 rows
+    ...         phase = 2 * np.pi * 0.15 * (np.cos(tilt) * xx + np.sin(tilt) * yy)
+    ...         frame += (np.hypot(xx - cx, yy - cy) < 30) * (1 + np.cos(phase))
+    ...         boxes.append(Box(cx, cy, 60))
+    >>> field = fringe_roll_field(frame, boxes)
+    >>> round(float(np.degrees(field["per_row"]) * 100), 1), round(float(np.degrees(field["angle"])), 1)
+    (1.0, 5.0)
+    """
+    img = _check_image(image)
+    if isinstance(min_score, (bool, np.bool_)) or not (isinstance(min_score, (int, float, np.number))
+                                                        and 0.0 <= min_score <= 1.0):
+        raise ValueError(f"fringe_roll_field: min_score must be in [0, 1], got {min_score!r}")
+    if isinstance(min_pis, (bool, np.bool_)) or not isinstance(min_pis, (int, np.integer)) or min_pis < 4:
+        raise ValueError(f"fringe_roll_field: min_pis must be an integer >= 4, got {min_pis!r}")
+    found = detect(img) if boxes is None else list(boxes)
+    read = [(a, b.x_px, b.y_px) for b in found if b.score >= min_score
+            for a in [_spectral_fringe_angle(img, b)] if a is not None]
+    if len(read) < min_pis:
+        return None
+    v = np.array(read, dtype=np.float64)
+    v[:, 0] = _unwrapped(v[:, 0], np.ones(len(v)))
+    a = np.c_[np.ones(len(v)), v[:, 1] - (img.shape[1] - 1) / 2, v[:, 2] - (img.shape[0] - 1) / 2]
+    coef, *_ = np.linalg.lstsq(a, v[:, 0], rcond=None)
+    resid = v[:, 0] - a @ coef
+    var = float(resid @ resid) / (len(v) - 3)
+    gram = a.T @ a
+    cov = np.linalg.pinv(gram) * var
+    return dict(angle=_fold_direction(float(coef[0])), per_col=float(coef[1]), per_row=float(coef[2]),
+                se_col=float(np.sqrt(cov[1, 1])), se_row=float(np.sqrt(cov[2, 2])),
+                spread=float(np.sqrt(var)), n=len(v))
+
+
+def _unwrapped(angles, weights):
+    """Direction angles (rad, (K,), in (-pi/2, pi/2]) taken where they do not straddle the fold.
+
+    Directions, not vectors: where their weighted mean direction (of the doubled angles) lies
+    within 45 degrees of +-90 (fringes along the rows), each is moved by a multiple of pi to
+    within pi/2 of it, so that angles on both sides of +-90 degrees are not averaged or fitted
+    apart. Elsewhere they are returned as they are: a stray PI read near +-90 degrees then stays
+    on its own side of the others, where a median weighs it as before.
+    """
+    a = np.asarray(angles, float)
+    w = np.asarray(weights, float)
+    if not w.sum() > 0:
+        w = np.ones(a.size)
+    ref = 0.5 * math.atan2(float(w @ np.sin(2 * a)), float(w @ np.cos(2 * a)))
+    if abs(ref) <= math.pi / 4:
+        return a
+    return ref + (a - ref + math.pi / 2) % math.pi - math.pi / 2
 
 
 def _weighted_median(values, weights):
@@ -810,9 +906,13 @@ def _spectral_fringe_angle(img, box, min_fringes=3.0):
     px = fx[0, j]
     if 0 < j < power.shape[1] - 1:
         px += vertex(power[i, j - 1], power[i, j], power[i, j + 1]) / size
+    elif j == 0:
+        # on the half plane's edge (fringes along the rows) the bin at -fx is the mirror of the
+        # one at +fx and -fy: without it such angles would snap to exactly +-90 degrees
+        px += vertex(power[(-i) % size, 1], power[i, 0], power[i, 1]) / size
     if math.hypot(px, py) * box.d_px < min_fringes:
         return None
-    return math.atan2(py, px)
+    return _fold_direction(math.atan2(py, px))
 
 
 def _drop_glare_partners(img, boxes, roll=0.0):

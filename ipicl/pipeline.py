@@ -28,6 +28,7 @@ import datetime
 import hashlib
 import inspect
 import json
+import math
 import os
 import platform
 import sys
@@ -165,6 +166,30 @@ def _rows(key, system, shape, boxes, res):
     return rows
 
 
+#: Largest angle (rad) between the one roll a frame is turned by and the fringe direction
+#: :func:`ipicl.detect.fringe_roll_field` puts at one of its boxes before the run says so: 1 degree
+#: shifts the fringes of a 60-pixel PI with 10 fringes by a sixth of a period from top to bottom.
+ROLL_FIELD_WARN = math.radians(1.0)
+
+
+def _roll_field_warning(shape, boxes, roll, field):
+    """The warning for a frame of ``shape`` turned by one ``roll`` (rad) whose fringe direction
+    turns over it (``field``, :func:`ipicl.detect.fringe_roll_field`, or None), or None: where
+    the plane is significant (a rate 3 standard errors from 0) and puts a box more than
+    ``ROLL_FIELD_WARN`` from the roll."""
+    if field is None or not (abs(field["per_col"]) > 3 * field["se_col"] or abs(field["per_row"]) > 3 * field["se_row"]):
+        return None
+    c0, r0 = (shape[1] - 1) / 2, (shape[0] - 1) / 2
+    off = max(abs((field["angle"] + field["per_col"] * (b.x_px - c0) + field["per_row"] * (b.y_px - r0) - roll
+                   + math.pi / 2) % math.pi - math.pi / 2) for b in boxes)
+    if off <= ROLL_FIELD_WARN:
+        return None
+    return (f"roll: the fringe direction turns over the frame ({math.degrees(field['per_row']) * 1e3:+.1f} deg per "
+            f"1000 rows, {math.degrees(field['per_col']) * 1e3:+.1f} per 1000 columns, from {field['n']} PIs); "
+            f"turned by one roll of {math.degrees(roll):.2f} deg, PIs lie up to {math.degrees(off):.1f} deg off "
+            "the model's fringes, which keep one direction (docs/optics.md, 'A rolled camera')")
+
+
 def _pictures(image, system, boxes, res, rows, st, max_side):
     from .plots import model_image, overlay, pi_circles, png_bytes, residual_panels
 
@@ -200,7 +225,7 @@ def fit_one_frame(task):
         ``device`` (of the fit), ``host``, ``pid``, ``pictures`` (name to PNG bytes), ``warnings``,
         ``roll`` (the frame's roll, rad; 0 when not derotated).
     """
-    from .detect import detect, fringe_roll
+    from .detect import detect, fringe_roll, fringe_roll_field
     from .fit import FitSettings
     from .frame import fit_frame
     from .frames_io import _read_frame, derotate, derotated_boxes, original_pixels
@@ -244,6 +269,9 @@ def fit_one_frame(task):
             # noise the detector's statistics expect, and moved with it.
             stage = "roll"
             out["roll"] = fringe_roll(image, boxes) if roll == "auto" else float(roll)
+            told = _roll_field_warning(image.shape, boxes, out["roll"], fringe_roll_field(image, boxes))
+            if told:
+                out["warnings"].append(told)
             if out["roll"]:
                 # enlarged to hold all of the recorded frame: no box near a corner falls outside
                 recorded_shape = image.shape

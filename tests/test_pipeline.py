@@ -410,6 +410,51 @@ def test_fringe_roll_of_a_dense_frame_ignores_a_spurious_box():
     assert abs(np.degrees(fringe_roll(spurious, boxes + weak) - roll)) < 0.1
 
 
+def _striped_discs(shape, tilt_deg, freq=0.15, radius=30, step=130):
+    """Discs of fringes on a grid over ``shape``, each turned by ``tilt_deg(col, row)``, and their boxes."""
+    yy, xx = np.indices(shape)
+    frame, boxes = np.zeros(shape), []
+    for cy in range(radius + 10, shape[0] - radius - 10, step):
+        for cx in range(radius + 10, shape[1] - radius - 10, step):
+            tilt = np.radians(tilt_deg(cx, cy))
+            phase = 2 * np.pi * freq * (np.cos(tilt) * xx + np.sin(tilt) * yy)
+            frame += (np.hypot(xx - cx, yy - cy) < radius) * (1 + np.cos(phase))
+            boxes.append(Box(float(cx), float(cy), 2.0 * radius))
+    return frame, boxes
+
+
+@pytest.mark.parametrize("base", [5.0, 89.5])
+def test_fringe_roll_field_reads_a_fringe_direction_that_turns_over_the_frame(base):
+    from ipicl.detect import fringe_roll, fringe_roll_field
+    from ipicl.pipeline import _roll_field_warning
+
+    shape = (560, 700)
+    r0, c0 = (shape[0] - 1) / 2, (shape[1] - 1) / 2
+    # 4 degrees per 1000 rows and -1 per 1000 columns, as the fj_ipi frames (roll_field.md); at
+    # 89.5 degrees the directions cross +-90 and must not fold apart
+    frame, boxes = _striped_discs(shape, lambda c, r: base + 4e-3 * (r - r0) - 1e-3 * (c - c0))
+    field = fringe_roll_field(frame, boxes)
+    assert field["n"] == len(boxes) == 20
+    assert abs(np.degrees(field["per_row"]) * 1e3 - 4.0) < 0.1
+    assert abs(np.degrees(field["per_col"]) * 1e3 + 1.0) < 0.1
+    assert abs((np.degrees(field["angle"]) - base + 90) % 180 - 90) < 0.05
+    told = _roll_field_warning(shape, boxes, fringe_roll(frame, boxes), field)
+    assert told is not None and "turns over the frame" in told and "+4.0 deg per 1000 rows" in told
+    # one direction over the frame: no rate, no warning
+    flat, boxes = _striped_discs(shape, lambda c, r: base)
+    field = fringe_roll_field(flat, boxes)
+    assert abs(np.degrees(field["per_row"])) * 1e3 < 0.05 and abs(np.degrees(field["per_col"])) * 1e3 < 0.05
+    assert _roll_field_warning(shape, boxes, fringe_roll(flat, boxes), field) is None
+    assert fringe_roll_field(flat, boxes[:5]) is None
+    # PIs on both sides of +-90 degrees: their directions meet there, not at 0 (a median of the
+    # raw angles, -89.5 ... 88.5, would have read 88.5 or -88.5)
+    both, boxes = _striped_discs(shape, lambda c, r: (88.5, 89.5, 90.5, 91.5)[(c // 130 + r // 130) % 4])
+    assert abs(np.degrees(fringe_roll(both, boxes)) % 180 - 90) < 0.75
+    for bad in (dict(min_score=1.5), dict(min_score=True), dict(min_pis=3), dict(min_pis=6.0)):
+        with pytest.raises(ValueError, match="min_"):
+            fringe_roll_field(flat, boxes, **bad)
+
+
 def test_a_rolled_frame_is_turned_back_before_the_fit(frames, tmp_path):
     from ipicl.detect import detect
     from ipicl.frames_io import derotate, original_pixels
