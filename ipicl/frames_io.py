@@ -8,12 +8,13 @@ PNG), never a gamma-encoded PNG made for viewing.
 
 import contextlib
 import logging
-import numbers
 import threading
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from ._saturation import saturation_level
 
 __all__ = ["read_frame", "FrameWarning", "frame_paths", "derotate", "derotated_pixels", "derotated_boxes", "original_pixels",
            "turned_shape", "FRAME_SUFFIXES"]
@@ -296,10 +297,7 @@ def derotate(image, angle, expand=False, saturation=None):
         raise ValueError(f"image must be 2-D, got shape {img.shape}")
     angle = _check_angle(angle)
     if saturation is not None:
-        if isinstance(saturation, (bool, np.bool_)) or not (isinstance(saturation, numbers.Real)
-                                                            and np.isfinite(saturation)):
-            raise ValueError(f"saturation must be a finite number (the frame's units) or None, got {saturation!r}")
-        saturation = float(saturation)
+        saturation = saturation_level(saturation)
     if angle == 0.0:
         return img.copy()
     mat = _roll_matrix(angle)

@@ -29,12 +29,12 @@ The SSIM and NCC functionals lie in [-1, 1] (lower is better) and take a batch o
 shape (K, M, N), so a global search or finite differences evaluate many candidates at once.
 """
 
-import numbers
 
 import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage
 
+from ._saturation import saturation_level
 from .render import abs2
 
 __all__ = ["ssim", "position_mismatch", "spectrum", "diameter_mismatch", "fit_gain_offset", "residual_mismatch",
@@ -187,10 +187,7 @@ class Saturation:
 
     def __init__(self, obs, saturation):
         obs = _check_obs(obs)
-        if isinstance(saturation, (bool, np.bool_)) or not (isinstance(saturation, numbers.Real)
-                                                            and np.isfinite(saturation)):
-            raise ValueError(f"saturation must be a finite number (image units), got {saturation!r}")
-        self.saturation = float(saturation)
+        self.saturation = saturation_level(saturation)
         flat = obs.ravel()
         self.keep = flat < self.saturation
         self.clipped = int(flat.size - self.keep.sum())

@@ -5,10 +5,11 @@ library is needed; :func:`png_bytes` and :func:`write_png` store them.
 """
 
 import io
-import numbers
 from pathlib import Path
 
 import numpy as np
+
+from ._saturation import saturation_level
 
 __all__ = ["STATUS_COLOURS", "SMALLEST_SIDE_PX", "overlay", "residual_panels", "model_image", "pi_circles", "png_bytes", "write_png"]
 
@@ -255,9 +256,8 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
     shape = tuple(int(v) for v in shape)
     if obs.shape != shape:
         raise ValueError(f"observed must have the frame shape {shape}, got {obs.shape}")
-    if saturation is not None and (isinstance(saturation, (bool, np.bool_)) or not isinstance(saturation, numbers.Real)
-                                   or not np.isfinite(saturation)):
-        raise ValueError(f"saturation must be a finite number (the frame's units) or None, got {saturation!r}")
+    if saturation is not None:
+        saturation = saturation_level(saturation)
     if len(particles) == 0:
         return np.full(shape, float(np.median(obs)))
     unclipped = np.ones(shape, bool) if saturation is None else obs < saturation
@@ -294,7 +294,7 @@ def model_image(system, particles, shape, observed, *, backend="numpy", queue=No
         gain = max(0.0, float((excess * inten[mask]).sum()) / den) if den > 0 else 0.0
         field[r0:r0 + nr, c0:c0 + nc] += np.sqrt(gain) * e
     model = np.abs(field) ** 2 + background
-    return model if saturation is None else np.minimum(model, float(saturation))
+    return model if saturation is None else np.minimum(model, saturation)
 
 
 def _background(obs, covered, scale_px):
