@@ -6,7 +6,7 @@ detector score >= 0.5 (an overlap cluster of one, ``ipicl.frame.overlap_clusters
 margin of ``bench/real_frames.py``) is fitted twice with ``ipicl.fit_particle`` (box uncertainty
 3 px, ``box_reference="brightest"``, ``saturation=255``, ``ensemble=0``): on the frame turned by
 ``fringe_roll`` and on the frame turned by the angle that the frame's least-squares plane of PI
-angles (``roll_field.plane``) gives at the PI's centre. Lower residual (``mismatch["residual"]``,
+angles (``ipicl.detect.fringe_roll_field``) gives at the PI's centre. Lower residual (``mismatch["residual"]``,
 the least-squares misfit share of the snippet's variance) and lower ``P_dia`` (minus the spectral
 correlation) fit better. The plane is fitted to the same PIs' angles, so this says whether a
 position-dependent roll explains the frames better, not how well one drawn from other PIs would.
@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 import _host  # noqa: E402
-from roll_field import SYSTEM, pi_angles, plane  # noqa: E402
+from roll_field import SYSTEM  # noqa: E402
 
 U_PX = 3.0
 SATURATION = 255.0
@@ -54,7 +54,7 @@ def fit_turned(args):
 
 
 def main(argv=None):
-    from ipicl.detect import detect, fringe_roll
+    from ipicl.detect import detect, fringe_roll, fringe_roll_field
     from ipicl.frame import overlap_clusters
     from ipicl.frames_io import read_frame
 
@@ -71,14 +71,13 @@ def main(argv=None):
         img = read_frame(f)
         boxes = detect(img)
         roll = fringe_roll(img, boxes)
-        v = pi_angles(img)
+        field = fringe_roll_field(img, boxes)
         centre = ((img.shape[1] - 1) / 2, (img.shape[0] - 1) / 2)
-        c, *_ = plane(v, centre)
         for cluster in overlap_clusters(boxes, U_PX + 4.0):
             b = boxes[cluster[0]]
             if len(cluster) != 1 or b.score < 0.5:
                 continue
-            local = math.radians(c[0] + c[1] * (b.x_px - centre[0]) + c[2] * (b.y_px - centre[1]))
+            local = field["angle"] + field["per_col"] * (b.x_px - centre[0]) + field["per_row"] * (b.y_px - centre[1])
             jobs += [(f, b, roll), (f, b, local)]
             meta.append((f.stem, b.x_px, b.y_px, math.degrees(roll), math.degrees(local)))
     t0 = time.perf_counter()
@@ -98,7 +97,7 @@ def main(argv=None):
         f"- System: `{SYSTEM.relative_to(ROOT)}` (assumed set-up); fits: `fit_particle(turned frame, system, moved box, "
         f"box_uncertainty_px={U_PX:g}, ensemble=0, box_reference='brightest', saturation={SATURATION:g})`",
         "- One roll: `fringe_roll(frame, detect(frame))`; local: the frame's plane of PI angles "
-        "(`bench/roll_field.py`) at the PI's centre.",
+        "(`fringe_roll_field(frame, detect(frame))`) at the PI's centre.",
         "",
         "| PIs | residual lower with the local roll | median residual, one roll -> local | "
         "P_dia lower with the local roll | median P_dia, one roll -> local | median change of the residual |",
