@@ -334,6 +334,9 @@ class ParticleFit:
         Initial guess from the box, and the global search's diameter.
     message : str
         Why the status is not "ok".
+    on_bound : tuple of str
+        The parameters (of "x", "y", "z", "d") that ended on a bound of their search interval,
+        whatever the status.
     """
 
     x: float
@@ -347,6 +350,7 @@ class ParticleFit:
     seconds: float
     initial: dict = field(default_factory=dict)
     message: str = ""
+    on_bound: tuple = ()
 
     @property
     def particles(self):
@@ -1708,6 +1712,7 @@ def _finish(prob, st, t0, initial, final, unc):
     span = prob.upper - prob.lower
     on_bound = (np.abs(final - prob.lower) < 1e-3 * span) | (np.abs(final - prob.upper) < 1e-3 * span)
     poor = -p_coh < 0.05
+    names = tuple(n for n, b in zip("xyzd", on_bound) if b)
     if sig < LOW_SIGNIFICANCE:
         # the snippet barely shows the particle: any bound or poor fit follows from that
         status, message = "low_signal", (f"the particle explains the snippet at {sig:.1f} noise sigma "
@@ -1717,7 +1722,6 @@ def _finish(prob, st, t0, initial, final, unc):
                                           "no fringes, so d is not measured (its place moves with d as x does)")
     elif on_bound.any():
         # the bound is the likelier cause of a poor fit too: report it first
-        names = [n for n, b in zip("xyzd", on_bound) if b]
         status, message = "at_bound", f"{', '.join(names)} on the bound of the search interval"
         if on_bound[3]:
             # d's interval is the setting, not the box: a wider box would not free it
@@ -1730,4 +1734,4 @@ def _finish(prob, st, t0, initial, final, unc):
     return ParticleFit(float(final[0]), float(final[1]), float(final[2]), float(final[3]), status, unc,
                        dict(position=p_pos, diameter=p_dia, coherent=p_coh, total=p_pos + p_dia, residual=p_res,
                             significance=sig, structure=structure), prob.evals,
-                       time.perf_counter() - t0, initial, message)
+                       time.perf_counter() - t0, initial, message, names)

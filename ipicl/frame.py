@@ -730,6 +730,22 @@ def _joint_uncertainty(joint, live, est, fits, coupling):
                                               for q, v in zip("xyzd", row)}, joint.lower[k], joint.upper[k])
 
 
+def _to_restart(live, fits, excess, restart_sigma):
+    """The particles of ``live`` to search again from their boxes: those whose snippet the
+    cluster's model leaves unexplained (chi-square ``excess`` above ``restart_sigma``), and
+    those that ended ``at_bound`` with x on its bound.
+
+    Why x: a particle in a wrong diameter basin drags x to its bound to follow the glare
+    points' offset from the centre, which grows with d. Its excess can stay small where its PI
+    is a small share of the snippet or its neighbours take up the misfit (table 2, frame 750 at
+    +-1 px: a 121 um bubble overlapping a 196 um one, sized 95 um with x on its bound, excess
+    1.4; restarted, 0.4 um off). A bound in y or z alone says less: of the ten table-2 frames'
+    particles at +-1 px, 5 of the 17 with x on its bound were d outliers, 1 of the 26 with only
+    y or z on theirs (docs/dense_frames.md).
+    """
+    return [i for i in live if excess[i] > restart_sigma or (fits[i].status == "at_bound" and "x" in fits[i].on_bound)]
+
+
 def _restart_settings(st):
     """Settings of a search again from the box of a particle the model leaves unexplained: the
     wide-box searches on (``wide_box_search="auto"`` whatever the box uncertainty), since the
@@ -738,9 +754,9 @@ def _restart_settings(st):
 
 
 def _restart_cluster(img, system, boxes, cluster, fits, est, coupling, st, u, poor, joint_max=None):
-    """Search again from its box each particle ``poor`` of a jointly polished cluster, those
-    whose snippet the model leaves unexplained (chi-square excess above ``RESTART_SIGMA``), the
-    others in place; kept where the cluster's joint residual drops.
+    """Search again from its box each particle ``poor`` of a jointly polished cluster (those of
+    :func:`_to_restart`: unexplained, or with x on its bound), the others in place; kept where
+    the cluster's joint residual drops.
 
     ``fits``, ``est``, ``coupling``: the cluster's particles' results (dicts by particle).
     The sweeps' first, from-the-box search of a particle ran with only the brighter ones in
@@ -1020,7 +1036,8 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
     restarts : bool
         Search a particle again from its box, with the others in place, where the model of its
         cluster leaves its snippet unexplained at the pixel noise (chi-square excess above
-        ``restart_sigma`` of its standard deviations); kept where the cluster's residual drops
+        ``restart_sigma`` of its standard deviations) or its fit ended with x on its bound (a
+        wrong diameter basin drags x there); kept where the cluster's residual drops
         (in a cluster of more than ``joint_max``: the residual of the particle's group, it and
         its touching neighbours fitted jointly, the rest of the cluster held in place).
         This runs only where the model explains the frame's typical particle (median excess
@@ -1101,9 +1118,10 @@ def fit_frame(image, system, boxes, *, box_uncertainty_px=1.0, sweeps=3, split=T
                 fits[i], est[i], coupling[i] = fit, e, beta
 
     def poor_of(c, excess):
-        """The unexplained particles of cluster ``c`` where it is jointly polished, else []."""
+        """The particles of cluster ``c`` to restart (:func:`_to_restart`) where it is jointly
+        polished, else []."""
         live = [i for i in c if est[i] is not None and fits[i].status != "failed"]
-        poor = [i for i in live if excess[i] > restart_sigma]
+        poor = _to_restart(live, fits, excess, restart_sigma)
         return poor if st.polish and len(live) >= 2 and joint_max >= 2 else []
 
     def args(c):

@@ -561,6 +561,35 @@ def _table2_subframe(seed, idx, scale=1.0):
     return img, system, boxes, sub
 
 
+def test_particles_restarted_are_the_unexplained_and_those_with_x_on_its_bound():
+    from ipicl.fit import ParticleFit
+    from ipicl.frame import _to_restart
+
+    def fit(status, on_bound=()):
+        return ParticleFit(0.0, 0.0, 1e-3, 1e-4, status, {}, {}, 0, 0.0, on_bound=on_bound)
+
+    fits = {0: fit("ok"), 1: fit("at_bound", ("x",)), 2: fit("at_bound", ("y", "z")), 3: fit("ok"),
+            4: fit("at_bound", ("x", "z")), 5: fit("low_signal", ("x",)), 6: fit("at_bound", ("d",))}
+    excess = np.array([0.5, -1.0, 0.3, 2.5, np.nan, 0.0, 1.9])
+    assert _to_restart(list(fits), fits, excess, 2.0) == [1, 3, 4]
+    assert _to_restart([0, 2, 3], fits, excess, 3.0) == []
+
+
+def test_a_particle_with_x_on_its_bound_is_restarted_whatever_its_excess():
+    """Table 2, frame 750 at +-1 px: a 121 um bubble overlapping a 196 um one ends the sweeps
+    and the joint polish sized 95 um, x on its bound, its chi-square excess only 1.4 (below
+    restart_sigma: its neighbour takes up part of the misfit). Searched again from its box
+    because of the bound, it is found."""
+    img, system, boxes, sub = _table2_subframe(750, [9, 16])
+    without = ipicl.fit_frame(img, system, boxes, noise_var=0.001, restarts=False)
+    assert without.status[0] == "at_bound" and "x" in without.fits[0].on_bound
+    assert abs(without.particles.d[0] - sub.d[0]) > 10e-6
+    res = ipicl.fit_frame(img, system, boxes, noise_var=0.001)
+    assert len(res.timings["restarts"]) == 1
+    d_err = np.abs(res.particles.d - sub.d)
+    assert np.all(d_err < 2e-6), d_err * 1e6
+
+
 def test_boundary_pass_models_another_clusters_pi_in_the_window():
     """Table 2, frame 750: a 62.6 um bubble whose window holds the rim of a 153 um bubble's PI
     of another cluster is sized 11 um large (status ok) with that PI unexplained; with it in the

@@ -120,6 +120,8 @@ def test_a_diameter_on_the_end_of_d_range_names_d_range():
     fit = ipicl.fit_particle(img, system, ipicl.Box(float(col), float(row), system.d_pi(4.5e-3) / system.pixel_pitch))
     assert fit.status == "at_bound"
     assert fit.message.endswith("on the bound of the search interval (d: d_range 20-300 um)"), fit.message
+    assert "d" in fit.on_bound and set(fit.on_bound) <= set("xyzd")
+    assert ", ".join(fit.on_bound) + " on the bound" in fit.message
     assert abs(fit.d - 300e-6) < 1e-8
 
 

@@ -78,7 +78,7 @@ def test_tight_bounds_start_on_the_bound():
     box = box_of(system, p, shape, dx=2.0)  # the truth lies outside +-0.05 px
     fit = ipicl.fit_particle(frame(system, p, shape), system, box, box_uncertainty_px=0.05, **FAST)
     assert finite(fit)
-    assert fit.status == "at_bound" and "x" in fit.message
+    assert fit.status == "at_bound" and "x" in fit.message and "x" in fit.on_bound
 
 
 def test_identical_particles_on_top_of_each_other():
