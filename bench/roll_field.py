@@ -2,7 +2,8 @@
 
 Per PI of score >= 0.5, the direction across its fringes from its own spectrum
 (``ipicl.detect.fringe_roll(frame, [box], method="spectrum")``); per fj_ipi frame and pooled, the
-least-squares plane angle = a0 + ax (col - c0) + ay (row - r0) about the frame's centre, its
+least-squares plane angle = a0 + ax (col - c0) + ay (row - r0) about the frame's centre (both read
+and fitted as ``ipicl.detect.fringe_roll_field`` does), its
 standard errors, and the spread of the angles about the plane and about their mean. The same
 reading of PIs rendered with the fj_ipi system file over the frame (a 3 x 3 grid, +-400 px), and
 the geometric estimate of the rotation: a line of sight eps off the scattering plane (the plane
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 import ipicl
-from ipicl.detect import detect, fringe_roll
+from ipicl.detect import _angle_plane, _pi_angles, detect, fringe_roll
 from ipicl.frames_io import read_frame
 from ipicl.systemfile import load_system
 
@@ -36,27 +37,19 @@ SYSTEM = ROOT / "ipicl" / "data" / "systems" / "fj_ipi.toml"
 
 
 def pi_angles(image, min_score=0.5):
-    """(K, 3): angle (deg), column and row (px) of each detected PI with 3 fringes or more."""
-    rows = []
-    for b in detect(image):
-        if b.score < min_score:
-            continue
-        try:
-            a = fringe_roll(image, [b], method="spectrum")
-        except ValueError:
-            continue
-        rows.append((math.degrees(a), b.x_px, b.y_px))
-    return np.array(rows, dtype=float).reshape(-1, 3)
+    """(K, 3): angle (deg), column and row (px) of each detected PI with 3 fringes or more, as
+    ``fringe_roll_field`` reads them."""
+    v = _pi_angles(image, detect(image), min_score)
+    v[:, 0] = np.degrees(v[:, 0])
+    return v
 
 
 def plane(v, centre):
-    """Least-squares plane of the angles v[:, 0] over (col, row) about ``centre`` (col, row):
-    coefficients (a0, ax, ay), their standard errors, the residual and total standard deviations."""
-    a = np.c_[np.ones(len(v)), v[:, 1] - centre[0], v[:, 2] - centre[1]]
-    coef, *_ = np.linalg.lstsq(a, v[:, 0], rcond=None)
-    resid = v[:, 0] - a @ coef
-    cov = np.linalg.inv(a.T @ a) * resid.var(ddof=3)
-    return coef, np.sqrt(np.diag(cov)), float(resid.std()), float(v[:, 0].std())
+    """``fringe_roll_field``'s least-squares plane of the angles v[:, 0] over (col, row) about
+    ``centre`` (col, row): coefficients (a0, ax, ay), their standard errors, the residual and
+    total standard deviations."""
+    coef, se, resid = _angle_plane(v, centre)
+    return coef, se, float(resid.std()), float(v[:, 0].std())
 
 
 def model_angles(system, z=0.027, d=120e-6, offsets=(-400, 0, 400)):

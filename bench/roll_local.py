@@ -54,7 +54,7 @@ def fit_turned(args):
 
 
 def main(argv=None):
-    from ipicl.detect import detect, fringe_roll, fringe_roll_field
+    from ipicl.detect import _roll_at, detect, fringe_roll, fringe_roll_field
     from ipicl.frame import overlap_clusters
     from ipicl.frames_io import read_frame
 
@@ -72,12 +72,11 @@ def main(argv=None):
         boxes = detect(img)
         roll = fringe_roll(img, boxes)
         field = fringe_roll_field(img, boxes)
-        centre = ((img.shape[1] - 1) / 2, (img.shape[0] - 1) / 2)
         for cluster in overlap_clusters(boxes, U_PX + 4.0):
             b = boxes[cluster[0]]
             if len(cluster) != 1 or b.score < 0.5:
                 continue
-            local = field["angle"] + field["per_col"] * (b.x_px - centre[0]) + field["per_row"] * (b.y_px - centre[1])
+            local = _roll_at(field, img.shape, b.x_px, b.y_px)
             jobs += [(f, b, roll), (f, b, local)]
             meta.append((f.stem, b.x_px, b.y_px, math.degrees(roll), math.degrees(local)))
     t0 = time.perf_counter()

@@ -812,22 +812,47 @@ def fringe_roll_field(image, boxes=None, min_score=0.5, min_pis=6):
         raise ValueError(f"fringe_roll_field: min_score must be in [0, 1], got {min_score!r}")
     if isinstance(min_pis, (bool, np.bool_)) or not isinstance(min_pis, (int, np.integer)) or min_pis < 4:
         raise ValueError(f"fringe_roll_field: min_pis must be an integer >= 4, got {min_pis!r}")
-    found = detect(img) if boxes is None else list(boxes)
-    read = [(a, b.x_px, b.y_px) for b in found if b.score >= min_score
-            for a in [_spectral_fringe_angle(img, b)] if a is not None]
-    if len(read) < min_pis:
+    v = _pi_angles(img, detect(img) if boxes is None else boxes, min_score)
+    if len(v) < min_pis:
         return None
-    v = np.array(read, dtype=np.float64)
-    v[:, 0] = _unwrapped(v[:, 0], np.ones(len(v)))
-    a = np.c_[np.ones(len(v)), v[:, 1] - (img.shape[1] - 1) / 2, v[:, 2] - (img.shape[0] - 1) / 2]
+    coef, se, resid = _angle_plane(v, _centre(img.shape))
+    return dict(angle=_fold_direction(float(coef[0])), per_col=float(coef[1]), per_row=float(coef[2]),
+                se_col=float(se[1]), se_row=float(se[2]), spread=float(np.sqrt(resid @ resid / (len(v) - 3))),
+                n=len(v))
+
+
+def _centre(shape):
+    """The centre (col, row), in pixels, of a frame of ``shape`` (M, N): the plane's origin."""
+    return (shape[1] - 1) / 2, (shape[0] - 1) / 2
+
+
+def _pi_angles(img, boxes, min_score):
+    """(K, 3): the fringe direction (rad, unwrapped as a set, :func:`_unwrapped`), column and
+    row (pixels) of each box of score >= ``min_score`` with at least 3 fringes across it."""
+    read = [(a, b.x_px, b.y_px) for b in boxes if b.score >= min_score
+            for a in [_spectral_fringe_angle(img, b)] if a is not None]
+    v = np.array(read, dtype=np.float64).reshape(-1, 3)
+    if len(v):
+        v[:, 0] = _unwrapped(v[:, 0], np.ones(len(v)))
+    return v
+
+
+def _angle_plane(v, centre):
+    """Least-squares plane ``angle = a0 + a_col (col - c0) + a_row (row - r0)`` of ``v`` (K, 3)
+    (angle, column, row in pixels; K >= 4) about ``centre`` (c0, r0): the coefficients (3,),
+    their standard errors (3,) and the residuals (K,), in the angles' unit."""
+    a = np.c_[np.ones(len(v)), v[:, 1] - centre[0], v[:, 2] - centre[1]]
     coef, *_ = np.linalg.lstsq(a, v[:, 0], rcond=None)
     resid = v[:, 0] - a @ coef
-    var = float(resid @ resid) / (len(v) - 3)
-    gram = a.T @ a
-    cov = np.linalg.pinv(gram) * var
-    return dict(angle=_fold_direction(float(coef[0])), per_col=float(coef[1]), per_row=float(coef[2]),
-                se_col=float(np.sqrt(cov[1, 1])), se_row=float(np.sqrt(cov[2, 2])),
-                spread=float(np.sqrt(var)), n=len(v))
+    se = np.sqrt(np.diag(np.linalg.pinv(a.T @ a)) * float(resid @ resid) / (len(v) - 3))
+    return coef, se, resid
+
+
+def _roll_at(field, shape, col, row):
+    """The fringe direction (rad) that ``field`` (:func:`fringe_roll_field` of a frame of
+    ``shape``) puts at pixel (``col``, ``row``)."""
+    c0, r0 = _centre(shape)
+    return field["angle"] + field["per_col"] * (col - c0) + field["per_row"] * (row - r0)
 
 
 def _unwrapped(angles, weights):

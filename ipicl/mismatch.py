@@ -29,7 +29,6 @@ The SSIM and NCC functionals lie in [-1, 1] (lower is better) and take a batch o
 shape (K, M, N), so a global search or finite differences evaluate many candidates at once.
 """
 
-
 import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage

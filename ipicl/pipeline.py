@@ -179,9 +179,10 @@ def _roll_field_warning(shape, boxes, roll, field):
     ``ROLL_FIELD_WARN`` from the roll."""
     if field is None or not (abs(field["per_col"]) > 3 * field["se_col"] or abs(field["per_row"]) > 3 * field["se_row"]):
         return None
-    c0, r0 = (shape[1] - 1) / 2, (shape[0] - 1) / 2
-    off = max(abs((field["angle"] + field["per_col"] * (b.x_px - c0) + field["per_row"] * (b.y_px - r0) - roll
-                   + math.pi / 2) % math.pi - math.pi / 2) for b in boxes)
+    from .detect import _roll_at
+
+    off = max(abs((_roll_at(field, shape, b.x_px, b.y_px) - roll + math.pi / 2) % math.pi - math.pi / 2)
+              for b in boxes)
     if off <= ROLL_FIELD_WARN:
         return None
     return (f"roll: the fringe direction turns over the frame ({math.degrees(field['per_row']) * 1e3:+.1f} deg per "
